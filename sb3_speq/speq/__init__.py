@@ -1,0 +1,13 @@
+from sb3_speq.speq.policies import DropoutEnsembleCritic, MlpPolicy, MultiInputPolicy, SPEQPolicy
+from sb3_speq.speq.schedule import StabilizationCallback
+from sb3_speq.speq.speq import SPEQ, NonFiniteLossError
+
+__all__ = [
+    "SPEQ",
+    "DropoutEnsembleCritic",
+    "MlpPolicy",
+    "MultiInputPolicy",
+    "NonFiniteLossError",
+    "SPEQPolicy",
+    "StabilizationCallback",
+]

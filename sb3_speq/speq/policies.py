@@ -1,0 +1,277 @@
+"""SPEQ policies: SAC's actor with an ensemble of dropout + LayerNorm critics."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BaseModel
+from stable_baselines3.common.preprocessing import get_action_dim
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
+from stable_baselines3.common.type_aliases import Schedule
+from stable_baselines3.sac.policies import SACPolicy
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_speq.common.dropout import dropout
+
+DROPOUT_METHODS = ("auto", "sparse", "torch")
+
+
+class DropoutEnsembleCritic(BaseModel):
+    """
+    ``n_critics`` Q-networks, each hidden layer ``Linear -> Dropout -> LayerNorm -> activation``
+    (DroQ, Hiraoka et al. 2022; the critics of SPEQ), output layer ``Linear``.
+
+    The networks are stored stacked, one tensor of shape ``(n_critics, ...)`` per layer, and run
+    as one batched matmul. This computes exactly what ``n_critics`` separate networks compute
+    (each has its own weights and its own dropout mask) with a fraction of the kernel launches
+    and optimizer tensors; it is the fused form the stabilization phase spends its time in.
+
+    ``forward`` returns a tuple of ``(batch, 1)`` tensors, one per critic, like SB3's
+    ``ContinuousCritic``, so SB3 code that consumes critics works unchanged.
+
+    :param observation_space: Observation space
+    :param action_space: Action space
+    :param net_arch: hidden layer sizes of each Q-network
+    :param features_extractor: Network to extract features
+    :param features_dim: Number of features
+    :param activation_fn: Activation function
+    :param normalize_images: Whether to normalize images or not, dividing by 255.0
+    :param n_critics: Number of Q-networks
+    :param share_features_extractor: Whether the features extractor is shared with the actor
+    :param dropout_rate: probability of dropping a hidden unit (0 disables dropout)
+    :param layer_norm: whether to apply LayerNorm after dropout in each hidden layer
+    :param dropout_method: mask sampler, see :func:`sb3_speq.common.dropout.dropout`
+    """
+
+    features_extractor: BaseFeaturesExtractor
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        net_arch: list[int],
+        features_extractor: BaseFeaturesExtractor,
+        features_dim: int,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        normalize_images: bool = True,
+        n_critics: int = 2,
+        share_features_extractor: bool = True,
+        dropout_rate: float = 0.01,
+        layer_norm: bool = True,
+        dropout_method: str = "auto",
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            features_extractor=features_extractor,
+            normalize_images=normalize_images,
+        )
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        self.dropout_rate = dropout_rate
+        self.layer_norm = layer_norm
+        self.dropout_method = dropout_method
+        self.activation = activation_fn()
+
+        sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        self.ln_weights = nn.ParameterList()
+        self.ln_biases = nn.ParameterList()
+        for idx, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+            # nn.Linear's default initialisation, drawn independently for each critic
+            bound = 1.0 / math.sqrt(n_in)
+            self.weights.append(nn.Parameter(th.empty(n_critics, n_in, n_out).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(th.empty(n_critics, 1, n_out).uniform_(-bound, bound)))
+            if layer_norm and idx < len(sizes) - 2:
+                self.ln_weights.append(nn.Parameter(th.ones(n_critics, 1, n_out)))
+                self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
+
+    @property
+    def n_hidden(self) -> int:
+        return len(self.weights) - 1
+
+    def q_values(self, qvalue_input: th.Tensor) -> th.Tensor:
+        """
+        All Q-values from already extracted ``[features, actions]``.
+
+        :param qvalue_input: ``(batch, features_dim + action_dim)``, or
+            ``(n_critics, batch, ...)`` to give each critic its own input
+        :return: ``(n_critics, batch, 1)``
+        """
+        h = qvalue_input if qvalue_input.dim() == 3 else qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
+        for idx in range(self.n_hidden):
+            h = th.baddbmm(self.biases[idx], h, self.weights[idx])
+            h = dropout(h, self.dropout_rate, self.training, self.dropout_method)
+            if self.layer_norm:
+                h = F.layer_norm(h, h.shape[-1:])
+                h = th.addcmul(self.ln_biases[idx], h, self.ln_weights[idx])
+            h = self.activation(h)
+        return th.baddbmm(self.biases[-1], h, self.weights[-1])
+
+    def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
+        # Learn the features extractor using the policy loss only
+        # when the features_extractor is shared with the actor
+        with th.set_grad_enabled(not self.share_features_extractor):
+            features = self.extract_features(obs, self.features_extractor)
+        return tuple(self.q_values(th.cat([features, actions], dim=1)).unbind(0))
+
+    def q1_forward(self, obs: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Q-value of the first network only (as SB3's ``ContinuousCritic.q1_forward``)."""
+        return self(obs, actions)[0]
+
+
+class SPEQPolicy(SACPolicy):
+    """
+    Policy class for SPEQ: SAC's tanh-Gaussian actor and an ensemble of dropout critics.
+
+    Takes every parameter of SB3's ``SACPolicy`` plus:
+
+    :param dropout_rate: dropout probability in every hidden layer of every critic (DroQ's and
+        SPEQ's regulariser; 0 turns dropout off)
+    :param layer_norm: LayerNorm after dropout in every critic hidden layer
+    :param target_dropout: keep dropout active in the target critics when computing TD targets,
+        as the authors' SPEQ code and DroQ do. SB3 would put the target in eval mode, which
+        silently disables it; ``False`` gives that behaviour.
+    :param dropout_method: how dropout masks are sampled: ``"auto"``, ``"sparse"`` or ``"torch"``
+        (same distribution, different speed; see :mod:`sb3_speq.common.dropout`)
+    """
+
+    critic: DropoutEnsembleCritic  # type: ignore[assignment]
+    critic_target: DropoutEnsembleCritic  # type: ignore[assignment]
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+        dropout_rate: float = 0.01,
+        layer_norm: bool = True,
+        target_dropout: bool = True,
+        dropout_method: str = "auto",
+    ):
+        if not 0.0 <= dropout_rate < 1.0:
+            raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
+        if dropout_method not in DROPOUT_METHODS:
+            raise ValueError(f"policy_kwargs['dropout_method'] must be one of {DROPOUT_METHODS}, got {dropout_method!r}")
+        if n_critics < 1:
+            raise ValueError(f"policy_kwargs['n_critics'] must be >= 1, got {n_critics!r}")
+        self.dropout_rate = dropout_rate
+        self.layer_norm = layer_norm
+        self.target_dropout = target_dropout
+        self.dropout_method = dropout_method
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=share_features_extractor,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        super()._build(lr_schedule)
+        # SACPolicy puts the target in eval mode; SPEQ's TD targets are computed with dropout on.
+        self.critic_target.set_training_mode(self.target_dropout)
+
+    def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> DropoutEnsembleCritic:  # type: ignore[override]
+        critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
+        critic_kwargs.update(
+            dropout_rate=self.dropout_rate,
+            layer_norm=self.layer_norm,
+            dropout_method=self.dropout_method,
+        )
+        return DropoutEnsembleCritic(**critic_kwargs).to(self.device)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dropout_rate=self.dropout_rate,
+            layer_norm=self.layer_norm,
+            target_dropout=self.target_dropout,
+            dropout_method=self.dropout_method,
+        )
+        return data
+
+
+MlpPolicy = SPEQPolicy
+
+
+class MultiInputPolicy(SPEQPolicy):
+    """
+    SPEQ policy for ``Dict`` observation spaces (features from SB3's ``CombinedExtractor``).
+    Same parameters as :class:`SPEQPolicy`.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        net_arch: list[int] | dict[str, list[int]] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        use_sde: bool = False,
+        log_std_init: float = -3,
+        use_expln: bool = False,
+        clip_mean: float = 2.0,
+        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
+        features_extractor_kwargs: dict[str, Any] | None = None,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+        n_critics: int = 2,
+        share_features_extractor: bool = False,
+        dropout_rate: float = 0.01,
+        layer_norm: bool = True,
+        target_dropout: bool = True,
+        dropout_method: str = "auto",
+    ):
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=net_arch,
+            activation_fn=activation_fn,
+            use_sde=use_sde,
+            log_std_init=log_std_init,
+            use_expln=use_expln,
+            clip_mean=clip_mean,
+            features_extractor_class=features_extractor_class,
+            features_extractor_kwargs=features_extractor_kwargs,
+            normalize_images=normalize_images,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            n_critics=n_critics,
+            share_features_extractor=share_features_extractor,
+            dropout_rate=dropout_rate,
+            layer_norm=layer_norm,
+            target_dropout=target_dropout,
+            dropout_method=dropout_method,
+        )

@@ -1,0 +1,459 @@
+"""SPEQ: SAC at UTD 1 with dropout critics and periodic offline stabilization phases."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.common.vec_env import VecEnv
+
+from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
+from sb3_speq.speq.schedule import StabilizationCallback
+from sb3_speq.speq.stabilization import FastStabilization, critic_loss, fast_path_unsupported, min_target_q, reference_update
+
+SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
+
+STABILIZATION_IMPLS = ("fast", "reference")
+ACTOR_Q_REDUCTIONS = ("mean", "min")
+
+
+class NonFiniteLossError(RuntimeError):
+    """A critic loss became NaN or infinite; training stopped before stepping on it."""
+
+
+def _check_int(name: str, value: Any, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+class SPEQ(SAC):
+    """
+    Offline Stabilization Phases for Efficient Q-Learning (SPEQ).
+
+    SAC at an update-to-data ratio of 1 with dropout + LayerNorm critics (as in DroQ) and, every
+    ``stabilization_freq`` env steps (F), an offline stabilization phase of ``stabilization_steps``
+    (N) critic-only updates on the fixed replay buffer.
+
+    Paper: Romeo, Macaluso, Sestini, Bagdanov, "SPEQ: Offline Stabilization Phases for Efficient
+    Q-Learning in High Update-To-Data Ratio Reinforcement Learning", RLC 2025.
+    Reference implementation: https://github.com/CarloRomeo427/SPEQ
+
+    Parameters not listed here are SB3 SAC's and mean the same thing. Defaults follow the paper
+    (``learning_starts=5000`` random steps, F = 10,000, N = 75,000).
+
+    :param policy: The policy model to use (``MlpPolicy``, ``MultiInputPolicy``)
+    :param env: The environment to learn from (if registered in Gym, can be str)
+    :param learning_rate: learning rate for the Adam optimizers (critics, actor, entropy coefficient)
+    :param buffer_size: size of the replay buffer
+    :param learning_starts: random-action steps before learning (and before the first phase)
+    :param batch_size: mini-batch size, online and in phases
+    :param tau: the soft (Polyak) target update coefficient, online and in phases
+    :param gamma: the discount factor
+    :param train_freq: update the model every ``train_freq`` steps
+    :param gradient_steps: critic updates per rollout online (the UTD ratio; 1 for SPEQ)
+    :param action_noise: the action noise type (None by default)
+    :param replay_buffer_class: replay buffer class (phases use the fast path for SB3's
+        ``ReplayBuffer`` and ``DictReplayBuffer``, the reference path for others)
+    :param replay_buffer_kwargs: keyword arguments for the replay buffer
+    :param optimize_memory_usage: memory-efficient replay buffer variant (phases then use the
+        reference path)
+    :param n_steps: n-step returns (phases then use the reference path)
+    :param ent_coef: entropy coefficient, ``"auto"`` to learn it
+    :param target_update_interval: online target update interval, in gradient steps (phases update
+        the targets after every update, as the authors' code does)
+    :param target_entropy: target entropy when learning ``ent_coef``
+    :param use_sde: whether to use gSDE instead of action noise exploration
+    :param sde_sample_freq: sample a new gSDE noise matrix every n steps
+    :param use_sde_at_warmup: whether to use gSDE instead of uniform sampling during warm up
+    :param stabilization_freq: the paper's F: a phase runs each time ``num_timesteps`` crosses a
+        multiple of it (0 disables phases, which leaves SAC with dropout critics, i.e. DroQ's
+        architecture at UTD ``gradient_steps``)
+    :param stabilization_steps: the paper's N: critic updates per phase
+    :param stabilization_impl: ``"fast"`` (default) or ``"reference"``: two implementations of the
+        same phase update; the reference one is plain SB3 code kept to test the fast one against
+    :param policy_delay: update the actor and entropy coefficient once every ``policy_delay``
+        online critic updates (DroQ's policy delay; 1 for SPEQ)
+    :param actor_q_reduction: how the actor loss combines the critics: ``"mean"`` (the authors'
+        and DroQ's code) or ``"min"`` (SB3 SAC)
+    :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
+        target critics, resampled every update (``None``: all critics, as in SAC and SPEQ)
+    :param stats_window_size: window size for the rollout logging
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments for the policy, e.g. ``dropout_rate``,
+        ``layer_norm``, ``target_dropout`` (see :class:`SPEQPolicy`)
+    :param verbose: 0 no output, 1 info (one line per phase), 2 debug
+    :param seed: seed for the pseudo random generators
+    :param device: device (cpu, cuda, ...) on which the code should be run
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
+        "MlpPolicy": MlpPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
+    policy: SPEQPolicy
+
+    def __init__(
+        self,
+        policy: str | type[SPEQPolicy],
+        env: GymEnv | str,
+        learning_rate: float | Schedule = 3e-4,
+        buffer_size: int = 1_000_000,
+        learning_starts: int = 5_000,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 1,
+        gradient_steps: int = 1,
+        action_noise: ActionNoise | None = None,
+        replay_buffer_class: type[ReplayBuffer] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        optimize_memory_usage: bool = False,
+        n_steps: int = 1,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        use_sde: bool = False,
+        sde_sample_freq: int = -1,
+        use_sde_at_warmup: bool = False,
+        stabilization_freq: int = 10_000,
+        stabilization_steps: int = 75_000,
+        stabilization_impl: str = "fast",
+        policy_delay: int = 1,
+        actor_q_reduction: str = "mean",
+        n_target_critics: int | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        _check_int("stabilization_freq", stabilization_freq, 0)
+        _check_int("stabilization_steps", stabilization_steps, 0)
+        _check_int("policy_delay", policy_delay, 1)
+        _check_int("batch_size", batch_size, 1)
+        _check_int("learning_starts", learning_starts, 0)
+        if stabilization_impl not in STABILIZATION_IMPLS:
+            raise ValueError(f"stabilization_impl must be one of {STABILIZATION_IMPLS}, got {stabilization_impl!r}")
+        if actor_q_reduction not in ACTOR_Q_REDUCTIONS:
+            raise ValueError(f"actor_q_reduction must be one of {ACTOR_Q_REDUCTIONS}, got {actor_q_reduction!r}")
+        if n_target_critics is not None:
+            _check_int("n_target_critics", n_target_critics, 1)
+            n_critics = (policy_kwargs or {}).get("n_critics", 2)
+            if n_target_critics > n_critics:
+                raise ValueError(f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {n_target_critics}")
+        dropout_rate = (policy_kwargs or {}).get("dropout_rate", 0.01)
+        if not isinstance(dropout_rate, float | int) or not 0.0 <= dropout_rate < 1.0:
+            raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau!r}")
+        if env is not None and not isinstance(env, str):
+            action_space = env.action_space
+            if not isinstance(action_space, spaces.Box):
+                raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {action_space!r}")
+        self.stabilization_freq = int(stabilization_freq)
+        self.stabilization_steps = int(stabilization_steps)
+        self.stabilization_impl = stabilization_impl
+        self.policy_delay = policy_delay
+        self.actor_q_reduction = actor_q_reduction
+        self.n_target_critics = n_target_critics
+        # Accounting, saved with the model (the paper's Table 1 counts each network update once)
+        self.n_stabilization_phases = 0
+        self.critic_updates_online = 0
+        self.critic_updates_stabilization = 0
+        self.actor_updates = 0
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if self.env is not None:
+            self._check_schedule(self.env)
+        if _init_setup_model:
+            self._setup_model()
+
+    def _check_schedule(self, env: VecEnv) -> None:
+        """F must not be crossed twice by one rollout, or phases would be skipped."""
+        if self.stabilization_freq == 0:
+            return
+        freq = self.train_freq
+        steps = freq if isinstance(freq, int) else freq[0] if isinstance(freq, tuple) else freq.frequency
+        unit = "step" if isinstance(freq, int) else freq[1] if isinstance(freq, tuple) else freq.unit.value
+        if unit == TrainFrequencyUnit.STEP.value and self.stabilization_freq < int(steps) * env.num_envs:
+            raise ValueError(
+                f"stabilization_freq must be >= train_freq steps x n_envs ({int(steps)} x {env.num_envs}), "
+                f"got {self.stabilization_freq}"
+            )
+
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
+        self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
+
+    # ----------------------------------------------------------------------------------- accounting
+
+    @property
+    def critic_updates(self) -> int:
+        """Critic mini-batch updates so far, online and in phases (each updates every critic)."""
+        return self.critic_updates_online + self.critic_updates_stabilization
+
+    @property
+    def total_gradient_steps(self) -> int:
+        """
+        Gradient steps counted as the paper's Table 1 counts them: each update of each network
+        once (``n_critics`` per critic update, one per actor update; the entropy coefficient is not
+        a network). SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M.
+        """
+        return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
+
+    def current_ent_coef(self) -> th.Tensor:
+        """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
+        if self.log_ent_coef is not None:
+            return th.exp(self.log_ent_coef.detach())
+        return self.ent_coef_tensor
+
+    def _record_counters(self) -> None:
+        for prefix in ("train", "speq"):
+            self.logger.record(f"{prefix}/total_gradient_steps", self.total_gradient_steps)
+        self.logger.record("speq/n_stabilization_phases", self.n_stabilization_phases)
+        self.logger.record("speq/critic_updates_online", self.critic_updates_online)
+        self.logger.record("speq/critic_updates_stabilization", self.critic_updates_stabilization)
+        self.logger.record("speq/actor_updates", self.actor_updates)
+
+    # ------------------------------------------------------------------------------ online training
+
+    def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+        """
+        Online SAC updates: ``gradient_steps`` critic updates, the actor and alpha every
+        ``policy_delay`` of them.
+        """
+        self.policy.set_training_mode(True)
+        self.critic_target.set_training_mode(self.policy.target_dropout)
+        optimizers = [self.actor.optimizer, self.critic.optimizer]
+        if self.ent_coef_optimizer is not None:
+            optimizers += [self.ent_coef_optimizer]
+        self._update_learning_rate(optimizers)
+
+        ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
+        for gradient_step in range(gradient_steps):
+            replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+            if self.use_sde:
+                self.actor.reset_noise()
+            ent_coef = self.current_ent_coef()
+            ent_coefs.append(float(ent_coef))
+
+            with th.no_grad():
+                next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
+                next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
+                next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
+                target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
+            loss = critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
+            critic_losses.append(loss.item())
+            if not np.isfinite(critic_losses[-1]):
+                raise NonFiniteLossError(f"online critic loss is {critic_losses[-1]} at timestep {self.num_timesteps}")
+            self.critic.optimizer.zero_grad()
+            loss.backward()
+            self.critic.optimizer.step()
+            self.critic_updates_online += 1
+
+            if (gradient_step + 1) % self.policy_delay == 0:
+                actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
+                log_prob = log_prob.reshape(-1, 1)
+                if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                    ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+                    ent_coef_losses.append(ent_coef_loss.item())
+                    self.ent_coef_optimizer.zero_grad()
+                    ent_coef_loss.backward()
+                    self.ent_coef_optimizer.step()
+                q_pi = th.stack(self.critic(replay_data.observations, actions_pi))
+                q_pi = q_pi.mean(dim=0) if self.actor_q_reduction == "mean" else q_pi.min(dim=0).values
+                actor_loss = (ent_coef * log_prob - q_pi).mean()
+                actor_losses.append(actor_loss.item())
+                self.actor.optimizer.zero_grad()
+                actor_loss.backward()
+                self.actor.optimizer.step()
+                self.actor_updates += 1
+
+            if gradient_step % self.target_update_interval == 0:
+                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/ent_coef", np.mean(ent_coefs))
+        self.logger.record("train/critic_loss", np.mean(critic_losses))
+        if actor_losses:
+            self.logger.record("train/actor_loss", np.mean(actor_losses))
+        if ent_coef_losses:
+            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        self._record_counters()
+
+    # ------------------------------------------------------------------------ stabilization phase
+
+    def stabilize(self, n_updates: int, progress_bar: bool = False) -> dict[str, float]:
+        """
+        Run one offline stabilization phase: ``n_updates`` critic-only updates on the replay buffer
+        as it stands, no env interaction, actor and entropy coefficient frozen, targets Polyak-updated
+        after every update, the critics' optimizer (and its Adam state) shared with online training.
+
+        :param n_updates: number of critic updates (the paper's N)
+        :param progress_bar: show a progress bar over the updates
+        :return: the phase's statistics: ``updates``, ``seconds``, ``critic_loss_start``,
+            ``critic_loss_end``
+        """
+        _check_int("n_updates", n_updates, 0)
+        if self.replay_buffer is None or self.replay_buffer.size() == 0:
+            raise RuntimeError("stabilize() needs a non-empty replay buffer: collect transitions first")
+        start = time.perf_counter()
+        phase = self.n_stabilization_phases + 1
+        self.policy.set_training_mode(True)
+        self.critic_target.set_training_mode(self.policy.target_dropout)
+        self.actor.set_training_mode(False)
+
+        impl = self.stabilization_impl
+        reason = fast_path_unsupported(self) if impl == "fast" else None
+        if reason is not None:
+            if self.verbose >= 1 and not getattr(self, "_warned_fallback", False):
+                print(f"SPEQ: stabilization uses the reference path ({reason})")
+                self._warned_fallback = True
+            impl = "reference"
+        fast = FastStabilization(self) if impl == "fast" else None
+
+        # On CPU reading the loss costs nothing and lets us stop before stepping on a NaN; on GPU
+        # it would synchronise every update, so losses are kept on the device and checked in blocks.
+        check_every = 1 if self.device.type == "cpu" else 500
+        losses = th.empty(min(check_every, max(n_updates, 1)), device=self.device)
+        first_loss = last_loss = float("nan")
+        pbar = None
+        if progress_bar and n_updates > 0:
+            from tqdm.rich import tqdm
+
+            pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
+        done = 0
+        while done < n_updates:
+            block = min(check_every, n_updates - done)
+            for i in range(block):
+                if fast is not None:
+                    losses[i] = fast.update(fast.sample_indices())
+                else:
+                    losses[i] = reference_update(self)
+            values = losses[:block].cpu().numpy()
+            bad = np.flatnonzero(~np.isfinite(values))
+            if bad.size > 0:
+                raise NonFiniteLossError(
+                    f"critic loss is {values[bad[0]]} in stabilization phase {phase} at update "
+                    f"{done + int(bad[0]) + 1} of {n_updates}; training stopped"
+                )
+            if done == 0:
+                first_loss = float(values[0])
+            last_loss = float(values[-1])
+            done += block
+            self.critic_updates_stabilization += block
+            if pbar is not None:
+                pbar.update(block)
+        if pbar is not None:
+            pbar.close()
+        self.policy.set_training_mode(False)
+
+        seconds = time.perf_counter() - start
+        self.n_stabilization_phases = phase
+        stats = {
+            "updates": float(n_updates),
+            "seconds": seconds,
+            "critic_loss_start": first_loss,
+            "critic_loss_end": last_loss,
+        }
+        self.logger.record("speq/phase_updates", n_updates)
+        self.logger.record("speq/phase_seconds", seconds)
+        self.logger.record("speq/phase_updates_per_second", n_updates / seconds if seconds > 0 else 0.0)
+        self.logger.record("speq/phase_critic_loss_start", first_loss)
+        self.logger.record("speq/phase_critic_loss_end", last_loss)
+        self._record_counters()
+        if self.verbose >= 1:
+            print(
+                f"SPEQ stabilization phase {phase}: {n_updates} critic updates in {seconds:.1f} s "
+                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g})",
+                file=sys.stdout,
+            )
+        return stats
+
+    # ------------------------------------------------------------------------------------ learning
+
+    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
+        callbacks: list[BaseCallback] = []
+        if isinstance(callback, list):
+            callbacks.extend(callback)
+        elif isinstance(callback, BaseCallback):
+            callbacks.append(callback)
+        elif callback is not None:
+            callbacks.append(ConvertCallback(callback))
+        callbacks.append(StabilizationCallback(progress_bar=progress_bar))
+        return super()._init_callback(callbacks, progress_bar)
+
+    def learn(
+        self: SelfSPEQ,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "SPEQ",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfSPEQ:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        super().set_env(env, force_reset)
+        if self.env is not None:
+            self._check_schedule(self.env)
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_warned_fallback"]
+
+
+__all__ = ["SPEQ", "NonFiniteLossError"]

@@ -1,0 +1,236 @@
+"""
+What one stabilization phase does (paper, Algorithm 1 with G = N; authors' ``finetune_offline``).
+
+For ``N`` updates, on the replay buffer as it stands: sample a mini-batch uniformly from the whole
+buffer, draw ``a' ~ pi(.|s')`` from the frozen current policy, regress every critic on
+``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))`` with half the squared error
+summed over critics, take one step of the critics' (shared) optimizer, Polyak-update the targets.
+The actor and the entropy coefficient are not touched.
+
+Two implementations compute this:
+
+- :func:`reference_update`, the update written plainly against SB3's modules (``replay_buffer.sample``,
+  ``actor.action_log_prob``, ``polyak_update``). It works for every buffer, policy and feature
+  extractor SB3 supports and is the yardstick the fast path is tested against.
+- :class:`FastStabilization`, the same computation arranged for speed: the buffer frozen once per phase
+  into one tensor on the device (one gather per mini-batch), the frozen actor's Gaussian for every
+  next state computed once per phase with fresh noise drawn every update (the policy cannot change
+  during a phase, so this is exact in distribution), the critics run as one batched network,
+  ``_foreach_lerp_`` for the targets, and no host synchronisation in the loop on GPU.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.utils import polyak_update
+
+from sb3_speq.speq.policies import DropoutEnsembleCritic
+
+if TYPE_CHECKING:
+    from sb3_speq.speq.speq import SPEQ
+
+#: states per forward pass when precomputing features and the actor's distribution
+_CHUNK = 65_536
+#: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
+_TANH_EPS = 1e-6
+
+
+def min_target_q(next_q: th.Tensor, n_target: int | None) -> th.Tensor:
+    """
+    Clipped double-Q target: the minimum over the target critics, or over a random subset of
+    ``n_target`` of them (RedQ's in-target minimisation) when given.
+
+    :param next_q: ``(n_critics, batch, 1)`` target Q-values
+    :param n_target: size of the random subset, ``None`` for all critics
+    :return: ``(batch, 1)``
+    """
+    if n_target is not None and n_target < next_q.shape[0]:
+        subset = th.randperm(next_q.shape[0], device=next_q.device)[:n_target]
+        next_q = next_q.index_select(0, subset)
+    return next_q.min(dim=0).values
+
+
+def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
+    """Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss)."""
+    return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
+
+
+def reference_update(model: SPEQ) -> th.Tensor:
+    """
+    One stabilization update written plainly with SB3's building blocks.
+
+    :param model: the SPEQ model whose critics are updated
+    :return: the critic loss (detached)
+    """
+    replay_data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)  # type: ignore[union-attr]
+    discounts = replay_data.discounts if replay_data.discounts is not None else model.gamma
+    ent_coef = model.current_ent_coef()
+    with th.no_grad():
+        next_actions, next_log_prob = model.actor.action_log_prob(replay_data.next_observations)
+        next_q = th.stack(model.critic_target(replay_data.next_observations, next_actions))
+        next_q = min_target_q(next_q, model.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
+        target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
+    current_q = th.stack(model.critic(replay_data.observations, replay_data.actions))
+    loss = critic_loss(current_q, target_q)
+    model.critic.optimizer.zero_grad()
+    loss.backward()
+    model.critic.optimizer.step()
+    polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
+    return loss.detach()
+
+
+def fast_path_unsupported(model: SPEQ) -> str | None:
+    """
+    Why the fast path cannot run this model's phase, or ``None`` when it can.
+
+    :param model: the SPEQ model
+    :return: a reason, for the log message that announces the fallback to :func:`reference_update`
+    """
+    buffer = model.replay_buffer
+    if type(buffer) not in (ReplayBuffer, DictReplayBuffer):
+        return f"replay buffer class {type(buffer).__name__}"
+    if buffer.optimize_memory_usage:  # type: ignore[union-attr]
+        return "optimize_memory_usage=True"
+    if model.use_sde:
+        return "use_sde=True"
+    for name, critic in (("critic", model.critic), ("critic_target", model.critic_target)):
+        if any(True for _ in critic.features_extractor.parameters()):
+            return f"a {name} features extractor with trainable parameters"
+    return None
+
+
+class FastStabilization:
+    """
+    The stabilization phase's fast path: the replay buffer frozen into one device tensor.
+
+    Each row holds ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]`` where ``phi``
+    is the critic's (parameter-free) feature extractor, ``mu, sigma`` the frozen actor's Gaussian at
+    ``s'`` and ``c = -sum(log sigma) - A/2 log(2 pi)`` the constant part of its log-density.
+
+    :param model: the SPEQ model; its replay buffer, actor and entropy coefficient are read once
+    """
+
+    def __init__(self, model: SPEQ):
+        reason = fast_path_unsupported(model)
+        if reason is not None:
+            raise ValueError(f"the fast stabilization path does not support {reason}")
+        self.model = model
+        self.critic: DropoutEnsembleCritic = model.critic
+        self.critic_target: DropoutEnsembleCritic = model.critic_target
+        self.optimizer = model.critic.optimizer
+        self.device = model.device
+        self.batch_size = model.batch_size
+        self.tau = model.tau
+        self.n_target = model.n_target_critics
+        self.ent_coef = model.current_ent_coef()
+        self.params = list(self.critic.parameters())
+        self.target_params = list(self.critic_target.parameters())
+        buffer = model.replay_buffer
+        assert buffer is not None
+        self.n_envs = buffer.n_envs
+        self.upper_bound = buffer.buffer_size if buffer.full else buffer.pos
+        self.table, self.widths = self._freeze(model)
+        self.action_dim = self.widths[1]
+        self.input_dim = self.widths[0] + self.widths[1]
+
+    @th.no_grad()
+    def _freeze(self, model: SPEQ) -> tuple[th.Tensor, list[int]]:
+        buffer = model.replay_buffer
+        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
+        length, vec_normalize = self.upper_bound, model._vec_normalize_env
+        n = length * self.n_envs
+
+        def flat(array: np.ndarray) -> np.ndarray:
+            return array[:length].reshape(n, *array.shape[2:])
+
+        if isinstance(buffer, DictReplayBuffer):
+            obs_np: np.ndarray | dict[str, np.ndarray] = {k: flat(v) for k, v in buffer.observations.items()}
+            next_np: np.ndarray | dict[str, np.ndarray] = {k: flat(v) for k, v in buffer.next_observations.items()}
+        else:
+            obs_np, next_np = flat(buffer.observations), flat(buffer.next_observations)
+        rewards = flat(buffer.rewards).reshape(n, 1)
+        if vec_normalize is not None:
+            obs_np = vec_normalize.normalize_obs(obs_np)
+            next_np = vec_normalize.normalize_obs(next_np)
+            rewards = vec_normalize.normalize_reward(rewards)
+        dones = flat(buffer.dones) * (1.0 - flat(buffer.timeouts))
+
+        def as_tensor(array: np.ndarray | dict[str, np.ndarray], start: int, stop: int) -> th.Tensor | dict[str, th.Tensor]:
+            if isinstance(array, dict):
+                return {k: th.as_tensor(v[start:stop], device=self.device) for k, v in array.items()}
+            return th.as_tensor(array[start:stop], device=self.device)
+
+        columns = []
+        for start in range(0, n, _CHUNK):
+            stop = min(start + _CHUNK, n)
+            obs, next_obs = as_tensor(obs_np, start, stop), as_tensor(next_np, start, stop)
+            features = self.critic.extract_features(obs, self.critic.features_extractor)
+            next_features = self.critic_target.extract_features(next_obs, self.critic_target.features_extractor)
+            mean, log_std, _ = model.actor.get_action_dist_params(next_obs)
+            log_density_const = -log_std.sum(dim=1, keepdim=True) - 0.5 * mean.shape[1] * math.log(2 * math.pi)
+            columns.append(
+                th.cat(
+                    [
+                        features.float(),
+                        th.as_tensor(buffer.actions[:length].reshape(n, -1)[start:stop], device=self.device).float(),
+                        th.as_tensor(rewards[start:stop], device=self.device).float(),
+                        th.as_tensor(model.gamma * (1.0 - dones[start:stop]), device=self.device).float().reshape(-1, 1),
+                        next_features.float(),
+                        mean,
+                        log_std.exp(),
+                        log_density_const,
+                    ],
+                    dim=1,
+                )
+            )
+        action_dim = mean.shape[1]
+        widths = [features.shape[1], action_dim, 1, 1, next_features.shape[1], action_dim, action_dim, 1]
+        return th.cat(columns) if len(columns) > 1 else columns[0], widths
+
+    def sample_indices(self) -> th.Tensor:
+        """
+        Row indices of one uniform mini-batch.
+
+        On CPU they are drawn from numpy's global generator exactly as SB3's ``ReplayBuffer.sample``
+        draws them (transition, then env), so the fast and the reference path see the same batches
+        for the same seed; on GPU they are drawn on the device to keep the loop free of copies.
+        """
+        if self.device.type == "cpu":
+            batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
+            env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
+            return th.from_numpy(batch_inds * self.n_envs + env_inds)
+        return th.randint(0, self.upper_bound * self.n_envs, (self.batch_size,), device=self.device)
+
+    def update(self, indices: th.Tensor) -> th.Tensor:
+        """
+        One critic update on the rows ``indices``; same computation as :func:`reference_update`.
+
+        :param indices: ``(batch,)`` row indices into the frozen buffer
+        :return: the critic loss (detached, on the device)
+        """
+        rows = self.table.index_select(0, indices)
+        critic_input = rows[:, : self.input_dim]
+        _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(self.widths, dim=1)
+        with th.no_grad():
+            noise = th.randn(self.batch_size, self.action_dim, device=self.device)
+            next_actions = th.tanh(mean + std * noise)
+            next_log_prob = (
+                log_density_const
+                - 0.5 * noise.pow(2).sum(dim=1, keepdim=True)
+                - th.log(1 - next_actions.pow(2) + _TANH_EPS).sum(dim=1, keepdim=True)
+            )
+            next_q = self.critic_target.q_values(th.cat([next_features, next_actions], dim=1))
+            next_q = min_target_q(next_q, self.n_target) - self.ent_coef * next_log_prob
+            target_q = rewards + discounts * next_q
+        loss = critic_loss(self.critic.q_values(critic_input), target_q)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        with th.no_grad():
+            th._foreach_lerp_(self.target_params, self.params, self.tau)
+        return loss.detach()
