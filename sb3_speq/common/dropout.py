@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import torch as th
-from torch.nn import functional as F
 
 #: Above this rate the geometric sampler draws almost as many numbers as the dense one.
 SPARSE_MAX_RATE = 0.25
@@ -52,38 +51,27 @@ def dropped_positions(numel: int, p: float, device: th.device | str = "cpu") -> 
     return chunks[0] if len(chunks) == 1 else th.cat(chunks)
 
 
-def sparse_dropout(x: th.Tensor, p: float) -> th.Tensor:
+def dropout_(x: th.Tensor, p: float, method: str = "auto") -> float:
     """
-    Inverted dropout (``F.dropout`` in training mode) with a geometrically sampled mask.
+    Zero each element of ``x`` in place with probability ``p`` and return the inverted-dropout
+    scale ``1 / (1 - p)`` that is still to be applied to the kept elements.
 
-    :param x: input activations
+    Leaving the scale to the caller lets a following LayerNorm absorb it exactly:
+    ``LayerNorm(c * x, eps) == LayerNorm(x, eps / c**2)``. In place is autograd-safe on the output
+    of a matmul, which saves its inputs, not its output, for the backward pass.
+
+    :param x: activations, modified in place
     :param p: drop probability, in [0, 1)
-    :return: ``x`` with each element zeroed with probability ``p`` and the rest scaled by ``1/(1-p)``
+    :param method: ``"sparse"`` (geometric positions), ``"torch"`` (one Bernoulli draw per element
+        with torch's generator) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, where it is
+        measured faster, torch otherwise (on CUDA the dense Philox sampler is fast and needs no host
+        synchronisation)
+    :return: the scale ``1 / (1 - p)``
     """
     if p == 0.0:
-        return x
-    positions = dropped_positions(x.numel(), p, device=x.device)
-    # ``x * c`` saves nothing for its backward, so filling it in place is autograd-safe and
-    # spares the copy an out-of-place ``index_fill`` makes.
-    out = x * (1.0 / (1.0 - p))
-    out.view(-1).index_fill_(0, positions, 0.0)
-    return out
-
-
-def dropout(x: th.Tensor, p: float, training: bool, method: str = "auto") -> th.Tensor:
-    """
-    Inverted dropout with a choice of mask sampler.
-
-    :param x: input activations
-    :param p: drop probability, in [0, 1)
-    :param training: dropout is the identity when False
-    :param method: ``"sparse"`` (geometric positions), ``"torch"`` (``F.dropout``) or ``"auto"``:
-        sparse on CPU for ``p <= SPARSE_MAX_RATE`` (where it is measured faster), torch otherwise
-        (on CUDA the dense Philox sampler is already fast and needs no host synchronisation).
-    :return: the activations after dropout
-    """
-    if not training or p == 0.0:
-        return x
+        return 1.0
     if method == "sparse" or (method == "auto" and x.device.type == "cpu" and p <= SPARSE_MAX_RATE):
-        return sparse_dropout(x, p)
-    return F.dropout(x, p, training=True)
+        x.view(-1).index_fill_(0, dropped_positions(x.numel(), p, device=x.device), 0.0)
+    else:
+        x.mul_(th.empty_like(x).bernoulli_(1.0 - p))
+    return 1.0 / (1.0 - p)

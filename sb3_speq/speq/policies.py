@@ -15,9 +15,11 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_speq.common.dropout import dropout
+from sb3_speq.common.dropout import dropout_
 
 DROPOUT_METHODS = ("auto", "sparse", "torch")
+#: ``nn.LayerNorm``'s default epsilon
+_LN_EPS = 1e-5
 
 
 class DropoutEnsembleCritic(BaseModel):
@@ -106,10 +108,14 @@ class DropoutEnsembleCritic(BaseModel):
         h = qvalue_input if qvalue_input.dim() == 3 else qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
         for idx in range(self.n_hidden):
             h = th.baddbmm(self.biases[idx], h, self.weights[idx])
-            h = dropout(h, self.dropout_rate, self.training, self.dropout_method)
+            scale = dropout_(h, self.dropout_rate, self.dropout_method) if self.training else 1.0
             if self.layer_norm:
-                h = F.layer_norm(h, h.shape[-1:])
+                # LayerNorm(scale * h, eps) == LayerNorm(h, eps / scale**2): the dropout scale is
+                # applied exactly without another pass over the activations
+                h = F.layer_norm(h, h.shape[-1:], eps=_LN_EPS / scale**2)
                 h = th.addcmul(self.ln_biases[idx], h, self.ln_weights[idx])
+            elif scale != 1.0:
+                h = h * scale
             h = self.activation(h)
         return th.baddbmm(self.biases[-1], h, self.weights[-1])
 

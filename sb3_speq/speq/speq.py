@@ -10,6 +10,7 @@ import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.noise import ActionNoise
@@ -160,7 +161,9 @@ class SPEQ(SAC):
             raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau!r}")
-        if env is not None and not isinstance(env, str):
+        if isinstance(env, str):
+            env = maybe_make_env(env, verbose)
+        if env is not None:
             action_space = env.action_space
             if not isinstance(action_space, spaces.Box):
                 raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {action_space!r}")
@@ -358,10 +361,11 @@ class SPEQ(SAC):
             impl = "reference"
         fast = FastStabilization(self) if impl == "fast" else None
 
-        # On CPU reading the loss costs nothing and lets us stop before stepping on a NaN; on GPU
-        # it would synchronise every update, so losses are kept on the device and checked in blocks.
-        check_every = 1 if self.device.type == "cpu" else 500
-        losses = th.empty(min(check_every, max(n_updates, 1)), device=self.device)
+        # On CPU reading the loss costs nothing, so every update checks it before stepping; on GPU
+        # that would synchronise every update, so losses stay on the device and are checked in blocks.
+        check_finite = self.device.type == "cpu"
+        block_size = 1 if check_finite else 500
+        losses = th.empty(block_size, device=self.device)
         first_loss = last_loss = float("nan")
         pbar = None
         if progress_bar and n_updates > 0:
@@ -370,18 +374,22 @@ class SPEQ(SAC):
             pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
         done = 0
         while done < n_updates:
-            block = min(check_every, n_updates - done)
+            block = min(block_size, n_updates - done)
             for i in range(block):
                 if fast is not None:
-                    losses[i] = fast.update(fast.sample_indices())
+                    losses[i] = fast.update(fast.sample_indices(), check_finite)
                 else:
-                    losses[i] = reference_update(self)
+                    losses[i] = reference_update(self, check_finite)
             values = losses[:block].cpu().numpy()
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size > 0:
+                self.critic_updates_stabilization += int(bad[0]) if check_finite else block
+                if pbar is not None:
+                    pbar.close()
                 raise NonFiniteLossError(
                     f"critic loss is {values[bad[0]]} in stabilization phase {phase} at update "
                     f"{done + int(bad[0]) + 1} of {n_updates}; training stopped"
+                    + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
                 )
             if done == 0:
                 first_loss = float(values[0])

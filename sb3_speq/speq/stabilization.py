@@ -60,11 +60,12 @@ def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
 
 
-def reference_update(model: SPEQ) -> th.Tensor:
+def reference_update(model: SPEQ, check_finite: bool = True) -> th.Tensor:
     """
     One stabilization update written plainly with SB3's building blocks.
 
     :param model: the SPEQ model whose critics are updated
+    :param check_finite: skip the optimizer step when the loss is not finite
     :return: the critic loss (detached)
     """
     replay_data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)  # type: ignore[union-attr]
@@ -77,6 +78,8 @@ def reference_update(model: SPEQ) -> th.Tensor:
         target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
     current_q = th.stack(model.critic(replay_data.observations, replay_data.actions))
     loss = critic_loss(current_q, target_q)
+    if check_finite and not th.isfinite(loss):
+        return loss.detach()
     model.critic.optimizer.zero_grad()
     loss.backward()
     model.critic.optimizer.step()
@@ -206,11 +209,13 @@ class FastStabilization:
             return th.from_numpy(batch_inds * self.n_envs + env_inds)
         return th.randint(0, self.upper_bound * self.n_envs, (self.batch_size,), device=self.device)
 
-    def update(self, indices: th.Tensor) -> th.Tensor:
+    def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
         """
         One critic update on the rows ``indices``; same computation as :func:`reference_update`.
 
         :param indices: ``(batch,)`` row indices into the frozen buffer
+        :param check_finite: skip the optimizer step when the loss is not finite (synchronises
+            with the device, so the phase turns it off on GPU)
         :return: the critic loss (detached, on the device)
         """
         rows = self.table.index_select(0, indices)
@@ -228,6 +233,8 @@ class FastStabilization:
             next_q = min_target_q(next_q, self.n_target) - self.ent_coef * next_log_prob
             target_q = rewards + discounts * next_q
         loss = critic_loss(self.critic.q_values(critic_input), target_q)
+        if check_finite and not th.isfinite(loss):
+            return loss.detach()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()

@@ -1,0 +1,62 @@
+"""save/load keeps the dropout critics, counters and schedule; resumed training equals one run."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch as th
+
+from sb3_speq import SPEQ
+from tests.conftest import tiny_kwargs
+from tests.test_schedule import phase_timesteps
+
+
+def test_round_trip_keeps_critics_counters_and_settings(tmp_path) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(policy_kwargs={"net_arch": [32], "dropout_rate": 0.2}))
+    model.learn(250)
+    model.save(tmp_path / "speq")
+    loaded = SPEQ.load(tmp_path / "speq", env=model.get_env())
+    for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values()):
+        assert th.equal(a, b)
+    for name in (
+        "n_stabilization_phases",
+        "critic_updates_online",
+        "critic_updates_stabilization",
+        "actor_updates",
+        "stabilization_freq",
+        "stabilization_steps",
+        "total_gradient_steps",
+    ):
+        assert getattr(loaded, name) == getattr(model, name), name
+    assert loaded.critic.dropout_rate == 0.2
+    assert loaded.critic_target.training  # dropout still on in the target after loading
+    obs = np.zeros((3, 3), dtype=np.float32)
+    np.testing.assert_array_equal(model.predict(obs, deterministic=True)[0], loaded.predict(obs, deterministic=True)[0])
+
+
+def test_resumed_training_runs_phases_at_the_same_timesteps(tmp_path) -> None:
+    reference = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=70))
+    expected = phase_timesteps(reference, 400)
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=70))
+    first = phase_timesteps(model, 230)
+    model.save(tmp_path / "speq")
+    model.save_replay_buffer(tmp_path / "buffer")
+    loaded = SPEQ.load(tmp_path / "speq", env=model.get_env())
+    loaded.load_replay_buffer(tmp_path / "buffer")
+    assert loaded.replay_buffer.size() == model.replay_buffer.size()  # type: ignore[union-attr]
+    second = phase_timesteps(loaded, 170, reset_num_timesteps=False)
+
+    assert first + second == expected == [70, 140, 210, 280, 350]
+    assert loaded.num_timesteps == 400
+    assert loaded.n_stabilization_phases == reference.n_stabilization_phases == 5
+    assert loaded.total_gradient_steps == reference.total_gradient_steps
+
+
+def test_resume_after_a_boundary_at_the_end_of_the_first_run(tmp_path) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    assert phase_timesteps(model, 200) == [100, 200]
+    model.save(tmp_path / "speq")
+    loaded = SPEQ.load(tmp_path / "speq", env=model.get_env())
+    loaded.replay_buffer = model.replay_buffer
+    # the phase at 200 already ran: the next one is at 300, not again at 200
+    assert phase_timesteps(loaded, 150, reset_num_timesteps=False) == [300]

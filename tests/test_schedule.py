@@ -1,0 +1,83 @@
+"""When phases run: every F env steps, n_envs-aware, never before learning_starts."""
+
+from __future__ import annotations
+
+import pytest
+from stable_baselines3.common.env_util import make_vec_env
+
+from sb3_speq import SPEQ
+from tests.conftest import tiny_kwargs
+
+
+def phase_timesteps(model: SPEQ, total: int, **learn_kwargs: object) -> list[int]:
+    seen: list[int] = []
+    original = model.stabilize
+
+    def spy(n_updates: int, progress_bar: bool = False) -> dict[str, float]:
+        seen.append(model.num_timesteps)
+        return original(n_updates, progress_bar=progress_bar)
+
+    model.stabilize = spy  # type: ignore[method-assign]
+    model.learn(total, **learn_kwargs)  # type: ignore[arg-type]
+    del model.stabilize
+    return seen
+
+
+def test_one_env_phase_every_f_steps() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=0))
+    assert phase_timesteps(model, 500) == [100, 200, 300, 400, 500]
+    assert model.n_stabilization_phases == 5
+
+
+def test_three_envs_phase_when_num_timesteps_crosses_a_multiple_of_f() -> None:
+    env = make_vec_env("Pendulum-v1", n_envs=3, seed=0)
+    model = SPEQ("MlpPolicy", env, **tiny_kwargs(learning_starts=0, stabilization_freq=10))
+    # num_timesteps runs 3, 6, 9, 12, ...: the first value past each multiple of 10
+    assert phase_timesteps(model, 60) == [12, 21, 30, 42, 51, 60]
+
+
+def test_no_phase_before_learning_starts() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=250))
+    assert phase_timesteps(model, 500) == [300, 400, 500]
+
+
+def test_phase_at_learning_starts_when_it_is_a_multiple_of_f() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=200))
+    assert phase_timesteps(model, 300) == [200, 300]
+
+
+def test_phase_runs_after_the_transition_is_stored_and_before_the_online_update() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=0))
+    sizes, online = [], []
+    original = model.stabilize
+
+    def spy(n_updates: int, progress_bar: bool = False) -> dict[str, float]:
+        sizes.append(model.replay_buffer.size())  # type: ignore[union-attr]
+        online.append(model.critic_updates_online)
+        return original(n_updates, progress_bar=progress_bar)
+
+    model.stabilize = spy  # type: ignore[method-assign]
+    model.learn(100)
+    # the buffer holds transitions 1..100; online updates ran after steps 1..99 only
+    assert sizes == [100]
+    assert online == [99]
+
+
+@pytest.mark.parametrize("overrides", [{"stabilization_freq": 0}, {"stabilization_steps": 0}])
+def test_zero_disables_phases(overrides: dict) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(**overrides))
+    assert phase_timesteps(model, 300) == []
+    assert model.critic_updates_stabilization == 0
+
+
+def test_user_callbacks_still_run() -> None:
+    calls = []
+
+    def callback(locals_: dict, globals_: dict) -> bool:
+        calls.append(1)
+        return True
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    model.learn(120, callback=callback)
+    assert len(calls) == 120
+    assert model.n_stabilization_phases == 1

@@ -1,0 +1,119 @@
+"""What a phase updates, and the fast path against the reference update."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_speq import SPEQ, NonFiniteLossError
+from tests.conftest import tiny_kwargs
+
+
+def trained(**overrides: object) -> SPEQ:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, **overrides))
+    model.learn(300)
+    return model
+
+
+def snapshot(module: th.nn.Module) -> list[th.Tensor]:
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def changed(before: list[th.Tensor], module: th.nn.Module) -> bool:
+    return any(not th.equal(a, b) for a, b in zip(before, module.parameters()))
+
+
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_phase_updates_critics_only(impl: str) -> None:
+    model = trained(stabilization_impl=impl)
+    actor, critic, target = snapshot(model.actor), snapshot(model.critic), snapshot(model.critic_target)
+    log_ent_coef = model.log_ent_coef.detach().clone()
+    actor_state = {k: v.clone() for k, v in model.actor.optimizer.state_dict()["state"][0].items()}
+    steps_before = model.critic.optimizer.state_dict()["state"][0]["step"].item()
+    online, actor_updates = model.critic_updates_online, model.actor_updates
+
+    stats = model.stabilize(25)
+
+    assert not changed(actor, model.actor)
+    assert th.equal(log_ent_coef, model.log_ent_coef.detach())
+    for key, value in model.actor.optimizer.state_dict()["state"][0].items():
+        assert th.equal(value, actor_state[key])
+    assert changed(critic, model.critic)
+    assert changed(target, model.critic_target)
+    # the critics' Adam state is the online one, carried on
+    assert model.critic.optimizer.state_dict()["state"][0]["step"].item() == steps_before + 25
+    assert (model.critic_updates_online, model.actor_updates) == (online, actor_updates)
+    assert model.critic_updates_stabilization == 25
+    assert model.n_stabilization_phases == 1
+    assert stats["updates"] == 25 and np.isfinite(stats["critic_loss_end"])
+
+
+def test_targets_are_polyak_averages_of_the_critics() -> None:
+    model = trained(tau=1.0)
+    model.stabilize(1)
+    for online, target in zip(model.critic.parameters(), model.critic_target.parameters()):
+        th.testing.assert_close(online, target)
+
+
+def test_fast_path_matches_reference_without_dropout() -> None:
+    # Same seed, same buffer: the two implementations draw the same batches and the same noise.
+    results = []
+    for impl in ("reference", "fast"):
+        model = trained(stabilization_impl=impl, policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+        np.random.seed(123)
+        th.manual_seed(123)
+        stats = model.stabilize(300)
+        results.append((stats, snapshot(model.critic), snapshot(model.critic_target)))
+    (ref_stats, ref_critic, ref_target), (fast_stats, fast_critic, fast_target) = results
+    assert fast_stats["critic_loss_start"] == pytest.approx(ref_stats["critic_loss_start"], rel=1e-5)
+    assert fast_stats["critic_loss_end"] == pytest.approx(ref_stats["critic_loss_end"], rel=1e-3)
+    for a, b in zip(ref_critic + ref_target, fast_critic + fast_target):
+        th.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_fast_path_matches_reference_with_several_envs() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    losses = []
+    for impl in ("reference", "fast"):
+        env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+        model = SPEQ("MlpPolicy", env, **tiny_kwargs(stabilization_freq=0, stabilization_impl=impl))
+        model.policy_kwargs["dropout_rate"] = 0.0
+        model.critic.dropout_rate = model.critic_target.dropout_rate = 0.0
+        model.learn(200)
+        np.random.seed(7)
+        th.manual_seed(7)
+        losses.append(model.stabilize(50)["critic_loss_end"])
+    assert losses[1] == pytest.approx(losses[0], rel=1e-3)
+
+
+def test_dropout_active_in_target_by_default_and_off_on_request() -> None:
+    x = th.randn(64, 4)
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.5})
+    assert model.critic_target.training
+    with th.no_grad():
+        assert not th.equal(model.critic_target.q_values(x), model.critic_target.q_values(x))
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.5, "target_dropout": False})
+    model.stabilize(2)
+    assert not model.critic_target.training
+    with th.no_grad():
+        assert th.equal(model.critic_target.q_values(x), model.critic_target.q_values(x))
+
+
+def test_non_finite_loss_stops_training_and_names_phase_and_update() -> None:
+    model = trained()
+    model.stabilize(3)
+    with th.no_grad():
+        model.replay_buffer.rewards[5:10] = np.inf  # type: ignore[union-attr]
+    model.batch_size = model.replay_buffer.size()  # every batch now holds an infinite reward
+    before = snapshot(model.critic)
+    with pytest.raises(NonFiniteLossError, match=r"stabilization phase 2 at update 1 of 10"):
+        model.stabilize(10)
+    assert not changed(before, model.critic)  # nothing was trained on the bad loss
+
+
+def test_stabilize_needs_data() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    with pytest.raises(RuntimeError, match="non-empty replay buffer"):
+        model.stabilize(10)
