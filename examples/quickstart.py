@@ -37,7 +37,9 @@ def main() -> None:
         verbose=1,
     )
     model.learn(args.steps, progress_bar=True)
-    mean_return, std_return = evaluate_policy(model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True)
+    mean_return, std_return = evaluate_policy(
+        model, gym.make(args.env), n_eval_episodes=args.eval_episodes, deterministic=True
+    )
     print(
         f"{args.env}: mean return {mean_return:.1f} +/- {std_return:.1f} over {args.eval_episodes} episodes "
         f"after {model.num_timesteps} env steps, {model.n_stabilization_phases} stabilization phases, "

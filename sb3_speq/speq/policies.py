@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
 
@@ -84,7 +85,7 @@ class DropoutEnsembleCritic(BaseModel):
         self.biases = nn.ParameterList()
         self.ln_weights = nn.ParameterList()
         self.ln_biases = nn.ParameterList()
-        for idx, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:])):
+        for idx, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
             # nn.Linear's default initialisation, drawn independently for each critic
             bound = 1.0 / math.sqrt(n_in)
             self.weights.append(nn.Parameter(th.empty(n_critics, n_in, n_out).uniform_(-bound, bound)))

@@ -155,7 +155,9 @@ class SPEQ(SAC):
             _check_int("n_target_critics", n_target_critics, 1)
             n_critics = (policy_kwargs or {}).get("n_critics", 2)
             if n_target_critics > n_critics:
-                raise ValueError(f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {n_target_critics}")
+                raise ValueError(
+                    f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {n_target_critics}"
+                )
         dropout_rate = (policy_kwargs or {}).get("dropout_rate", 0.01)
         if not isinstance(dropout_rate, float | int) or not 0.0 <= dropout_rate < 1.0:
             raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
@@ -302,6 +304,7 @@ class SPEQ(SAC):
                 actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
                 log_prob = log_prob.reshape(-1, 1)
                 if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+                    assert isinstance(self.target_entropy, float)
                     ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
                     ent_coef_losses.append(ent_coef_loss.item())
                     self.ent_coef_optimizer.zero_grad()

@@ -123,16 +123,16 @@ class FastStabilization:
         if reason is not None:
             raise ValueError(f"the fast stabilization path does not support {reason}")
         self.model = model
-        self.critic: DropoutEnsembleCritic = model.critic
-        self.critic_target: DropoutEnsembleCritic = model.critic_target
+        self.critic: DropoutEnsembleCritic = model.policy.critic
+        self.critic_target: DropoutEnsembleCritic = model.policy.critic_target
         self.optimizer = model.critic.optimizer
         self.device = model.device
         self.batch_size = model.batch_size
         self.tau = model.tau
         self.n_target = model.n_target_critics
         self.ent_coef = model.current_ent_coef()
-        self.params = list(self.critic.parameters())
-        self.target_params = list(self.critic_target.parameters())
+        self.params: list[th.Tensor] = list(self.critic.parameters())
+        self.target_params: list[th.Tensor] = list(self.critic_target.parameters())
         buffer = model.replay_buffer
         assert buffer is not None
         self.n_envs = buffer.n_envs

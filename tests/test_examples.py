@@ -1,0 +1,51 @@
+"""The README's quick start runs as documented (at a tiny budget)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quickstart_trains_and_evaluates(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "quickstart.py"),
+            "--steps",
+            "300",
+            "--freq",
+            "100",
+            "--n-updates",
+            "50",
+            "--learning-starts",
+            "100",
+            "--eval-episodes",
+            "1",
+            "--save",
+            str(tmp_path / "model"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "SPEQ stabilization phase 2: 50 critic updates" in result.stdout
+    assert "Pendulum-v1: mean return" in result.stdout
+    assert (tmp_path / "model.zip").exists()
+
+
+def test_docs_build(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (tmp_path / "site" / "speq" / "index.html").exists()
