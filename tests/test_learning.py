@@ -2,9 +2,9 @@
 SPEQ must earn its return: on Pendulum-v1 after 3,000 env steps it reaches a score SAC does not.
 
 Calibration (``benchmarks/pendulum_check.py``, 2-core Xeon, torch 2.13 CPU, one thread; mean return
-of 10 deterministic episodes): SAC with the same settings and env steps scored -1029, -822, -850 for
-seeds 0-2; SPEQ (F = 500, N = 1,500) scored -167, -184 and -178 (see docs/speq.md). -400 sits
-well above every SAC run and well below every SPEQ run. Pendulum's best return is about -150.
+of 10 deterministic episodes): SAC with the same settings and env steps scored -1029, -822, -850,
+-767, -1029 for seeds 0-4; SPEQ (F = 500, N = 1,500) scored -167, -184, -109, -188, -128 (see
+docs/speq.md). -400 sits well above every SAC run and well below every SPEQ run.
 """
 
 from __future__ import annotations

@@ -1,0 +1,83 @@
+"""
+RL Baselines3 Zoo integration: ``rl_zoo3 train --algo speq`` and friends.
+
+RL Zoo has no plugin mechanism: ``--algo`` choices come from the dict ``rl_zoo3.utils.ALGOS`` and the
+default hyperparameters from ``<rl_zoo3>/hyperparams/{algo}.yml``. :func:`register` adds SPEQ to
+that dict, its Optuna sampler and converter to ``rl_zoo3.hyperparams_opt``, and points the experiment
+manager at this package's ``speq.yml`` when the user gives no ``--conf-file``. It runs automatically
+when ``rl_zoo3`` is imported (the ``sb3_speq_zoo.pth`` startup hook installed with the package), or
+explicitly through the ``sb3-speq-zoo`` command.
+"""
+
+from __future__ import annotations
+
+import functools
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+#: algorithm names this package adds to RL Zoo
+ZOO_ALGOS = ("speq",)
+
+
+def hyperparams_path(algo: str = "speq") -> Path:
+    """
+    Path of the RL Zoo YAML shipped with this package (``sb3_speq/hyperparams``; the repository's
+    top-level ``hyperparams/`` is a link to that folder, so there is one file).
+
+    :param algo: algorithm name, the file is ``{algo}.yml``
+    :return: the path, valid for wheel and editable installs
+    """
+    return Path(str(resources.files("sb3_speq.hyperparams") / f"{algo}.yml"))
+
+
+def register() -> None:
+    """Register SPEQ with RL Zoo (idempotent). Requires ``rl_zoo3``."""
+    import rl_zoo3.exp_manager as exp_manager
+    import rl_zoo3.hyperparams_opt as hyperparams_opt
+    from rl_zoo3.utils import ALGOS
+
+    from sb3_speq import SPEQ
+    from sb3_speq.zoo.hyperparams_opt import convert_speq_params, sample_speq_params
+
+    ALGOS["speq"] = SPEQ
+    hyperparams_opt.HYPERPARAMS_SAMPLER["speq"] = sample_speq_params
+    hyperparams_opt.HYPERPARAMS_CONVERTER["speq"] = convert_speq_params
+    manager = exp_manager.ExperimentManager
+    if not getattr(manager, "_sb3_speq_patched", False):
+        manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
+        manager.objective = _keep_policy_kwargs(manager.objective)  # type: ignore[method-assign]
+        manager._sb3_speq_patched = True  # type: ignore[attr-defined]
+
+
+def _default_config(init: Any) -> Any:
+    """Use this package's YAML for SPEQ unless the user passed ``--conf-file``."""
+
+    @functools.wraps(init)
+    def wrapper(self: Any, args: Any, algo: str, *rest: Any, config: str | None = None, **kwargs: Any) -> None:
+        if config is None and algo in ZOO_ALGOS:
+            config = str(hyperparams_path(algo))
+        init(self, args, algo, *rest, config=config, **kwargs)
+
+    return wrapper
+
+
+def _keep_policy_kwargs(objective: Any) -> Any:
+    """
+    RL Zoo replaces ``policy_kwargs`` with the sampled one; for SPEQ the sampled keys are merged
+    into the YAML's instead, so e.g. a configured ``net_arch`` survives tuning of ``dropout_rate``.
+    """
+
+    @functools.wraps(objective)
+    def wrapper(self: Any, trial: Any) -> float:
+        if self.algo not in ZOO_ALGOS:
+            return objective(self, trial)
+        from sb3_speq.zoo import hyperparams_opt
+
+        token = hyperparams_opt.BASE_POLICY_KWARGS.set(dict(self._hyperparams.get("policy_kwargs") or {}))
+        try:
+            return objective(self, trial)
+        finally:
+            hyperparams_opt.BASE_POLICY_KWARGS.reset(token)
+
+    return wrapper

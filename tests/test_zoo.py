@@ -1,0 +1,103 @@
+"""RL Zoo end to end: the real ``rl_zoo3`` CLI in a subprocess, at tiny budgets on Pendulum-v1."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("rl_zoo3")
+optuna = pytest.importorskip("optuna")
+
+from sb3_speq import SPEQ  # noqa: E402
+from sb3_speq.zoo import hyperparams_path  # noqa: E402
+
+TINY = ["learning_starts:100", "stabilization_freq:200", "stabilization_steps:30", "policy_kwargs:dict(net_arch=[32])"]
+ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "OMP_NUM_THREADS": "1"}
+
+
+def zoo(*args: str, cwd: Path, module: str | None = None) -> subprocess.CompletedProcess:
+    command = [sys.executable, "-m", module] if module else [str(Path(sys.executable).parent / "rl_zoo3")]
+    result = subprocess.run([*command, *args], cwd=cwd, capture_output=True, text=True, timeout=600, env=ENV, check=False)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    return result
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    cwd = tmp_path_factory.mktemp("zoo")
+    result = zoo("train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "400", "-f", "logs", "-params", *TINY, cwd=cwd)
+    assert f"Loading hyperparameters from: {hyperparams_path()}" in result.stdout
+    assert "SPEQ stabilization phase 2: 30 critic updates" in result.stdout
+    return cwd
+
+
+def test_the_shipped_yaml_is_found() -> None:
+    assert hyperparams_path().is_file()
+
+
+def test_train_saves_a_model_speq_loads(trained: Path) -> None:
+    model = SPEQ.load(trained / "logs" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    assert model.n_stabilization_phases == 2
+    assert model.stabilization_steps == 30
+
+
+def test_conf_file_from_the_user_wins(tmp_path: Path) -> None:
+    conf = tmp_path / "mine.yml"
+    conf.write_text(
+        "Pendulum-v1:\n  n_timesteps: 150\n  policy: MlpPolicy\n  learning_starts: 50\n"  # keep
+        "  stabilization_freq: 100\n  stabilization_steps: 7\n"
+    )
+    result = zoo("train", "--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "--conf-file", str(conf), cwd=tmp_path)
+    assert f"Loading hyperparameters from: {conf}" in result.stdout
+    assert "SPEQ stabilization phase 1: 7 critic updates" in result.stdout
+
+
+def test_enjoy_and_record_video(trained: Path) -> None:
+    result = zoo("enjoy", "--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "--no-render", "-n", "250", cwd=trained)
+    assert "Mean reward" in result.stdout
+    zoo("--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "-n", "50", cwd=trained, module="rl_zoo3.record_video")
+    assert list((trained / "logs").rglob("*.mp4"))
+
+
+def test_explicit_console_script(tmp_path: Path) -> None:
+    script = str(Path(sys.executable).parent / "sb3-speq-zoo")
+    result = subprocess.run(
+        [script, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "250", "-f", "logs", "-params", *TINY],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**ENV, "SB3_SPEQ_NO_ZOO_HOOK": "1"},
+        check=False,
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "logs" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip").exists()
+
+
+def test_two_workers_fill_one_study(tmp_path: Path) -> None:
+    storage = tmp_path / "study.log"
+    args = ["train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "-optimize", "--n-trials", "2"]
+    args += ["--n-evaluations", "1", "--eval-episodes", "1", "--study-name", "shared", "--storage", str(storage)]
+    args += ["-params", "learning_starts:100", "policy_kwargs:dict(net_arch=[32])", "-f", "logs"]
+    command = [str(Path(sys.executable).parent / "rl_zoo3"), *args]
+    workers = [
+        subprocess.Popen(
+            [*command, "--seed", str(seed)], cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV
+        )
+        for seed in (1, 2)
+    ]
+    for worker in workers:
+        _, err = worker.communicate(timeout=600)
+        assert worker.returncode == 0, err.decode()[-3000:]
+    study = optuna.load_study(
+        study_name="shared",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
+    )
+    complete = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(complete) == 4  # 2 trials from each worker, in one study
+    for trial in complete:
+        assert {"stabilization_freq", "stabilization_steps", "dropout_rate"} <= set(trial.params)

@@ -1,0 +1,40 @@
+"""The SPEQ Optuna sampler and converter."""
+
+from __future__ import annotations
+
+import pytest
+
+optuna = pytest.importorskip("optuna")
+pytest.importorskip("rl_zoo3")
+
+from sb3_speq.zoo import register  # noqa: E402
+from sb3_speq.zoo.hyperparams_opt import BASE_POLICY_KWARGS, convert_speq_params, sample_speq_params  # noqa: E402
+
+
+def test_sampler_searches_f_and_n_and_keeps_configured_policy_kwargs() -> None:
+    study = optuna.create_study()
+    token = BASE_POLICY_KWARGS.set({"net_arch": [64, 64], "dropout_rate": 0.5})
+    try:
+        params = sample_speq_params(study.ask(), n_actions=1, n_envs=1, additional_args={})
+    finally:
+        BASE_POLICY_KWARGS.reset(token)
+    assert 1_000 <= params["stabilization_freq"] <= 50_000
+    assert 1_000 <= params["stabilization_steps"] <= 150_000
+    assert params["policy_kwargs"]["net_arch"] == [64, 64]  # kept
+    assert params["policy_kwargs"]["dropout_rate"] != 0.5  # sampled
+    assert params["batch_size"] in (64, 128, 256, 512)
+
+
+def test_converter_reloads_a_trial() -> None:
+    converted = convert_speq_params({"stabilization_freq": 5000, "stabilization_steps": 20000, "dropout_rate": 0.01})
+    assert converted == {"stabilization_freq": 5000, "stabilization_steps": 20000, "policy_kwargs": {"dropout_rate": 0.01}}
+
+
+def test_register_is_idempotent() -> None:
+    import rl_zoo3.hyperparams_opt as zoo_opt
+    from rl_zoo3.utils import ALGOS
+
+    register()
+    register()
+    assert ALGOS["speq"].__name__ == "SPEQ"
+    assert zoo_opt.HYPERPARAMS_SAMPLER["speq"] is sample_speq_params
