@@ -5,6 +5,7 @@ docs_dir: docs
 nav:
   - Home: index.md
   - SPEQ: speq.md
+  - RL Zoo and Optuna: zoo.md
 markdown_extensions:
   - tables
   - admonition

@@ -49,3 +49,22 @@ def test_docs_build(tmp_path: Path) -> None:
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert (tmp_path / "site" / "speq" / "index.html").exists()
+
+
+def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "examples" / "tune_speq.py"),
+            "--steps", "300", "--trials", "2", "--learning-starts", "100",
+            "--freq-range", "100", "200", "--steps-range", "10", "30", "--eval-episodes", "1",
+            "--plot", str(tmp_path / "front.png"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "Pareto front" in result.stdout
+    assert (tmp_path / "front.png").stat().st_size > 0
