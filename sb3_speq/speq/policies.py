@@ -146,6 +146,9 @@ class SPEQPolicy(SACPolicy):
         silently disables it; ``False`` gives that behaviour.
     :param dropout_method: how dropout masks are sampled: ``"auto"``, ``"sparse"`` or ``"torch"``
         (same distribution, different speed; see :mod:`sb3_speq.common.dropout`)
+
+    With ``torch.optim.Adam``/``AdamW`` and no ``fused``/``foreach`` in ``optimizer_kwargs``, the
+    optimizers are created with ``fused=True``.
     """
 
     critic: DropoutEnsembleCritic  # type: ignore[assignment]
@@ -184,6 +187,11 @@ class SPEQPolicy(SACPolicy):
         self.layer_norm = layer_norm
         self.target_dropout = target_dropout
         self.dropout_method = dropout_method
+        optimizer_kwargs = dict(optimizer_kwargs or {})
+        if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & optimizer_kwargs.keys():
+            # Same update rule in one kernel per step; measured 3x faster than the per-tensor loop
+            # torch uses by default on CPU (docs/performance.md)
+            optimizer_kwargs["fused"] = True
         super().__init__(
             observation_space,
             action_space,
