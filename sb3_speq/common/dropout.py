@@ -71,7 +71,10 @@ def dropout_(x: th.Tensor, p: float, method: str = "auto") -> float:
     if p == 0.0:
         return 1.0
     if method == "sparse" or (method == "auto" and x.device.type == "cpu" and p <= SPARSE_MAX_RATE):
-        x.view(-1).index_fill_(0, dropped_positions(x.numel(), p, device=x.device), 0.0)
+        positions = dropped_positions(x.numel(), p, device=x.device)
+        # ``put_`` takes flat indices on ``x`` itself: filling through ``x.view(-1)`` would make
+        # autograd wrap the in-place op on a view in CopySlices, measured ~0.2 ms per mask
+        x.put_(positions, th.zeros((), dtype=x.dtype, device=x.device).expand(positions.numel()))
     else:
         x.mul_(th.empty_like(x).bernoulli_(1.0 - p))
     return 1.0 / (1.0 - p)
