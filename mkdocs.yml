@@ -6,6 +6,7 @@ nav:
   - Home: index.md
   - SPEQ: speq.md
   - RL Zoo and Optuna: zoo.md
+  - Performance: performance.md
 markdown_extensions:
   - tables
   - admonition

@@ -15,7 +15,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -26,6 +26,7 @@ from sb3_speq.speq.stabilization import FastStabilization, critic_loss, fast_pat
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
 STABILIZATION_IMPLS = ("fast", "reference")
+STABILIZATION_UPDATES = ("critic", "critic_actor", "actor")
 ACTOR_Q_REDUCTIONS = ("mean", "min")
 
 
@@ -83,8 +84,13 @@ class SPEQ(SAC):
     :param stabilization_steps: the paper's N: critic updates per phase
     :param stabilization_impl: ``"fast"`` (default) or ``"reference"``: two implementations of the
         same phase update; the reference one is plain SB3 code kept to test the fast one against
+    :param stabilization_updates: what a phase updates: ``"critic"`` (the paper), or the
+        supplementary ablations ``"critic_actor"`` (the policy and alpha too) and ``"actor"`` (only
+        the policy and alpha); the ablations use the reference update
     :param policy_delay: update the actor and entropy coefficient once every ``policy_delay``
         online critic updates (DroQ's policy delay; 1 for SPEQ)
+    :param sample_reuse: SMR's M: each sampled online batch is used for this many consecutive
+        critic (and actor, alpha, target) updates (1: no reuse)
     :param actor_q_reduction: how the actor loss combines the critics: ``"mean"`` (the authors'
         and DroQ's code) or ``"min"`` (SB3 SAC)
     :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
@@ -131,7 +137,9 @@ class SPEQ(SAC):
         stabilization_freq: int = 10_000,
         stabilization_steps: int = 75_000,
         stabilization_impl: str = "fast",
+        stabilization_updates: str = "critic",
         policy_delay: int = 1,
+        sample_reuse: int = 1,
         actor_q_reduction: str = "mean",
         n_target_critics: int | None = None,
         stats_window_size: int = 100,
@@ -145,6 +153,9 @@ class SPEQ(SAC):
         _check_int("stabilization_freq", stabilization_freq, 0)
         _check_int("stabilization_steps", stabilization_steps, 0)
         _check_int("policy_delay", policy_delay, 1)
+        _check_int("sample_reuse", sample_reuse, 1)
+        if stabilization_updates not in STABILIZATION_UPDATES:
+            raise ValueError(f"stabilization_updates must be one of {STABILIZATION_UPDATES}, got {stabilization_updates!r}")
         _check_int("batch_size", batch_size, 1)
         _check_int("learning_starts", learning_starts, 0)
         if stabilization_impl not in STABILIZATION_IMPLS:
@@ -172,7 +183,9 @@ class SPEQ(SAC):
         self.stabilization_freq = int(stabilization_freq)
         self.stabilization_steps = int(stabilization_steps)
         self.stabilization_impl = stabilization_impl
+        self.stabilization_updates = stabilization_updates
         self.policy_delay = policy_delay
+        self.sample_reuse = sample_reuse
         self.actor_q_reduction = actor_q_reduction
         self.n_target_critics = n_target_critics
         # Accounting, saved with the model (the paper's Table 1 counts each network update once)
@@ -267,8 +280,9 @@ class SPEQ(SAC):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """
-        Online SAC updates: ``gradient_steps`` critic updates, the actor and alpha every
-        ``policy_delay`` of them.
+        Online SAC updates: ``gradient_steps`` sampled batches (the UTD ratio), each used for
+        ``sample_reuse`` critic updates (SMR), the actor and alpha updated every ``policy_delay``
+        critic updates, targets every ``target_update_interval``.
         """
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
@@ -277,51 +291,24 @@ class SPEQ(SAC):
             optimizers += [self.ent_coef_optimizer]
         self._update_learning_rate(optimizers)
 
-        ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
+        ent_coefs, critic_losses = [], []
+        actor_losses: list[float] = []
+        ent_coef_losses: list[float] = []
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
-            discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-            if self.use_sde:
-                self.actor.reset_noise()
-            ent_coef = self.current_ent_coef()
-            ent_coefs.append(float(ent_coef))
-
-            with th.no_grad():
-                next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-                next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
-                next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
-                target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
-            loss = critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
-            critic_losses.append(loss.item())
-            if not np.isfinite(critic_losses[-1]):
-                raise NonFiniteLossError(f"online critic loss is {critic_losses[-1]} at timestep {self.num_timesteps}")
-            self.critic.optimizer.zero_grad()
-            loss.backward()
-            self.critic.optimizer.step()
-            self.critic_updates_online += 1
-
-            if (gradient_step + 1) % self.policy_delay == 0:
-                actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
-                log_prob = log_prob.reshape(-1, 1)
-                if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
-                    assert isinstance(self.target_entropy, float)
-                    ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-                    ent_coef_losses.append(ent_coef_loss.item())
-                    self.ent_coef_optimizer.zero_grad()
-                    ent_coef_loss.backward()
-                    self.ent_coef_optimizer.step()
-                q_pi = th.stack(self.critic(replay_data.observations, actions_pi))
-                q_pi = q_pi.mean(dim=0) if self.actor_q_reduction == "mean" else q_pi.min(dim=0).values
-                actor_loss = (ent_coef * log_prob - q_pi).mean()
-                actor_losses.append(actor_loss.item())
-                self.actor.optimizer.zero_grad()
-                actor_loss.backward()
-                self.actor.optimizer.step()
-                self.actor_updates += 1
-
-            if gradient_step % self.target_update_interval == 0:
-                polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-                polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
+            for _ in range(self.sample_reuse):
+                if self.use_sde:
+                    self.actor.reset_noise()
+                ent_coefs.append(self.current_ent_coef().item())
+                critic_losses.append(self._critic_update(replay_data))
+                if not np.isfinite(critic_losses[-1]):
+                    raise NonFiniteLossError(f"online critic loss is {critic_losses[-1]} at timestep {self.num_timesteps}")
+                self.critic_updates_online += 1
+                if self.critic_updates_online % self.policy_delay == 0:
+                    self._actor_update(replay_data, actor_losses, ent_coef_losses)
+                if gradient_step % self.target_update_interval == 0:
+                    polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                    polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -332,6 +319,45 @@ class SPEQ(SAC):
         if ent_coef_losses:
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_counters()
+
+    def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True) -> float:
+        """One SAC critic update on a batch; skips the step and returns the loss if it is not finite."""
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+        ent_coef = self.current_ent_coef()
+        with th.no_grad():
+            next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
+            next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
+            next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
+            target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
+        loss = critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
+        value = loss.item()
+        if check_finite and not np.isfinite(value):
+            return value
+        self.critic.optimizer.zero_grad()
+        loss.backward()
+        self.critic.optimizer.step()
+        return value
+
+    def _actor_update(self, replay_data: ReplayBufferSamples, actor_losses: list[float], ent_coef_losses: list[float]) -> None:
+        """One SAC actor update and, when alpha is learned, one entropy-coefficient update."""
+        ent_coef = self.current_ent_coef()
+        actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
+        log_prob = log_prob.reshape(-1, 1)
+        if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
+            assert isinstance(self.target_entropy, float)
+            ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+            ent_coef_losses.append(ent_coef_loss.item())
+            self.ent_coef_optimizer.zero_grad()
+            ent_coef_loss.backward()
+            self.ent_coef_optimizer.step()
+        q_pi = th.stack(self.critic(replay_data.observations, actions_pi))
+        q_pi = q_pi.mean(dim=0) if self.actor_q_reduction == "mean" else q_pi.min(dim=0).values
+        actor_loss = (ent_coef * log_prob - q_pi).mean()
+        actor_losses.append(actor_loss.item())
+        self.actor.optimizer.zero_grad()
+        actor_loss.backward()
+        self.actor.optimizer.step()
+        self.actor_updates += 1
 
     # ------------------------------------------------------------------------ stabilization phase
 
@@ -353,10 +379,13 @@ class SPEQ(SAC):
         phase = self.n_stabilization_phases + 1
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
-        self.actor.set_training_mode(False)
+        if self.stabilization_updates == "critic":
+            self.actor.set_training_mode(False)
 
         impl = self.stabilization_impl
         reason = fast_path_unsupported(self) if impl == "fast" else None
+        if impl == "fast" and self.stabilization_updates != "critic":
+            reason = f"stabilization_updates={self.stabilization_updates!r}"
         if reason is not None:
             if self.verbose >= 1 and not getattr(self, "_warned_fallback", False):
                 print(f"SPEQ: stabilization uses the reference path ({reason})")
@@ -382,7 +411,7 @@ class SPEQ(SAC):
                 if fast is not None:
                     losses[i] = fast.update(fast.sample_indices(), check_finite)
                 else:
-                    losses[i] = reference_update(self, check_finite)
+                    losses[i] = reference_update(self, check_finite, self.stabilization_updates)
             values = losses[:block].cpu().numpy()
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size > 0:
@@ -398,7 +427,8 @@ class SPEQ(SAC):
                 first_loss = float(values[0])
             last_loss = float(values[-1])
             done += block
-            self.critic_updates_stabilization += block
+            if self.stabilization_updates != "actor":
+                self.critic_updates_stabilization += block
             if pbar is not None:
                 pbar.update(block)
         if pbar is not None:

@@ -60,31 +60,28 @@ def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
 
 
-def reference_update(model: SPEQ, check_finite: bool = True) -> th.Tensor:
+def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "critic") -> th.Tensor:
     """
-    One stabilization update written plainly with SB3's building blocks.
+    One stabilization update written plainly: SB3's ``replay_buffer.sample``, the model's online
+    SAC critic update, ``polyak_update``.
 
     :param model: the SPEQ model whose critics are updated
     :param check_finite: skip the optimizer step when the loss is not finite
-    :return: the critic loss (detached)
+    :param updates: ``"critic"`` (the paper); the ablations ``"critic_actor"`` and ``"actor"``
+        also (or only) update the policy and the entropy coefficient
+    :return: the critic loss (detached; 0 for ``"actor"``, which does not update the critics)
     """
     replay_data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)  # type: ignore[union-attr]
-    discounts = replay_data.discounts if replay_data.discounts is not None else model.gamma
-    ent_coef = model.current_ent_coef()
-    with th.no_grad():
-        next_actions, next_log_prob = model.actor.action_log_prob(replay_data.next_observations)
-        next_q = th.stack(model.critic_target(replay_data.next_observations, next_actions))
-        next_q = min_target_q(next_q, model.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
-        target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
-    current_q = th.stack(model.critic(replay_data.observations, replay_data.actions))
-    loss = critic_loss(current_q, target_q)
-    if check_finite and not th.isfinite(loss):
-        return loss.detach()
-    model.critic.optimizer.zero_grad()
-    loss.backward()
-    model.critic.optimizer.step()
-    polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
-    return loss.detach()
+    loss = float("nan")
+    if updates in ("critic", "critic_actor"):
+        loss = model._critic_update(replay_data, check_finite)
+        if np.isfinite(loss):
+            polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
+    if updates in ("critic_actor", "actor") and (np.isfinite(loss) or updates == "actor"):
+        model._actor_update(replay_data, [], [])
+        if updates == "actor":
+            loss = 0.0
+    return th.tensor(loss)
 
 
 def fast_path_unsupported(model: SPEQ) -> str | None:

@@ -1,0 +1,183 @@
+"""
+Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's knobs), and the
+gradient-step count each one makes (the paper's Table 1 counts each update of each network once).
+
+    from sb3_speq.presets import make_model, dry_count
+    model = make_model("droq", "Hopper-v5", seed=0)
+    dry_count("speq", env_steps=300_000).total   # 5_400_000
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from stable_baselines3 import SAC
+from stable_baselines3.common.type_aliases import GymEnv
+
+from sb3_speq.speq.speq import SPEQ
+
+#: per-environment settings of the paper's reference code: MBPO target entropies and DroQ's dropout table
+ENV_SETTINGS: dict[str, dict[str, float]] = {
+    "Hopper-v5": {"target_entropy": -1.0, "dropout_rate": 1e-4},
+    "Walker2d-v5": {"target_entropy": -3.0, "dropout_rate": 5e-3},
+    "Ant-v5": {"target_entropy": -4.0, "dropout_rate": 1e-2},
+    "Humanoid-v5": {"target_entropy": -2.0, "dropout_rate": 1e-1},
+}
+
+#: RedQ's reference code: an ensemble of 10 plain critics, target minimum over a random subset of 2
+_REDQ = {"n_critics": 10, "dropout_rate": 0.0, "layer_norm": False}
+_PLAIN = {"dropout_rate": 0.0, "layer_norm": False}
+_NO_PHASES = {"stabilization_freq": 0}
+
+
+@dataclass(frozen=True)
+class Preset:
+    """
+    One system of the paper.
+
+    :param name: the name the harness accepts
+    :param description: what it is, in the paper's terms
+    :param algo: ``"sac"`` (SB3's SAC) or ``"speq"`` (this package's engine)
+    :param kwargs: constructor arguments
+    :param policy_kwargs: policy arguments (``dropout_rate``, ``n_critics`` ...)
+    :param env_dropout: take the per-environment dropout rate of ``ENV_SETTINGS``
+    """
+
+    name: str
+    description: str
+    algo: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    policy_kwargs: dict[str, Any] = field(default_factory=dict)
+    env_dropout: bool = False
+
+
+def _droq(utd: int) -> Preset:
+    return Preset(
+        f"droq_utd{utd}" if utd != 20 else "droq",
+        f"DroQ: dropout + LayerNorm critics, UTD {utd}, actor and alpha once per env step",
+        "speq",
+        {**_NO_PHASES, "gradient_steps": utd, "policy_delay": utd},
+        env_dropout=True,
+    )
+
+
+PRESETS: dict[str, Preset] = {
+    p.name: p
+    for p in [
+        Preset("sac", "SAC at UTD 1 (SB3's SAC)", "sac"),
+        _droq(20),
+        *(_droq(utd) for utd in (2, 3, 9)),
+        Preset("droq_utd20", "DroQ at UTD 20 (the Figure 4 sweep's name for droq)", "speq",
+               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20}, env_dropout=True),
+        Preset("redq", "RedQ: 10 plain critics, target from a random 2, UTD 20, actor once per env step", "speq",
+               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2}, _REDQ),
+        Preset("smr_sac", "SMR-SAC: each sampled batch reused M = 10 times", "speq",
+               {**_NO_PHASES, "sample_reuse": 10, "actor_q_reduction": "min"}, _PLAIN),
+        Preset("smr_redq", "SMR-RedQ: RedQ with each batch reused M = 5 times", "speq",
+               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
+               _REDQ),
+        Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
+        Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
+        Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq",
+               {"n_target_critics": 2}, _REDQ),
+        Preset("speq_policy_too", "ablation: the policy is updated in phases too", "speq",
+               {"stabilization_updates": "critic_actor"}, env_dropout=True),
+        Preset("speq_policy_only", "ablation: only the policy is updated in phases", "speq",
+               {"stabilization_updates": "actor"}, env_dropout=True),
+    ]
+}  # fmt: skip
+
+
+def make_model(
+    preset: str,
+    env: GymEnv | str,
+    env_id: str | None = None,
+    scale: float = 1.0,
+    **overrides: Any,
+) -> SAC:
+    """
+    Build the model of a preset with the paper's shared settings (5,000 random steps, F = 10k,
+    N = 75k) and the environment's target entropy and dropout rate.
+
+    :param preset: a key of :data:`PRESETS`
+    :param env: the environment or its id
+    :param env_id: id used to look up ``ENV_SETTINGS`` when ``env`` is an object
+    :param scale: shrinks random steps, F and N together (CPU-sized runs)
+    :param overrides: constructor arguments that win over the preset's
+    :return: an SB3 ``SAC`` or a ``SPEQ``
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"scale must be in (0, 1], got {scale!r}")
+    spec = PRESETS[preset]
+    env_settings = ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {})
+    kwargs: dict[str, Any] = {"learning_starts": max(int(5_000 * scale), 1)}
+    if "target_entropy" in env_settings:
+        kwargs["target_entropy"] = env_settings["target_entropy"]
+    policy_kwargs = dict(spec.policy_kwargs)
+    if spec.env_dropout and "dropout_rate" in env_settings:
+        policy_kwargs["dropout_rate"] = env_settings["dropout_rate"]
+    if spec.algo == "speq":
+        kwargs["stabilization_freq"] = max(int(10_000 * scale), 1)
+        kwargs["stabilization_steps"] = max(int(75_000 * scale), 1)
+    kwargs.update(spec.kwargs)
+    if policy_kwargs:
+        kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
+    kwargs.update(overrides)
+    if spec.algo == "sac":
+        return SAC("MlpPolicy", env, **kwargs)
+    return SPEQ("MlpPolicy", env, **kwargs)
+
+
+@dataclass(frozen=True)
+class GradientCount:
+    """Updates a configuration makes; ``total`` counts each update of each network once."""
+
+    critic_updates: int
+    actor_updates: int
+    n_critics: int
+
+    @property
+    def total(self) -> int:
+        return self.n_critics * self.critic_updates + self.actor_updates
+
+
+def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: float = 1.0, **overrides: Any) -> GradientCount:
+    """
+    The gradient steps a preset makes in ``env_steps`` without running it.
+
+    The paper's Table 1 counts updates from the first env step, so the default ``learning_starts``
+    is 0 here; pass the real value to predict a run (``model_gradient_count`` of a finished run
+    then matches exactly).
+
+    :param preset: a key of :data:`PRESETS`
+    :param env_steps: env steps of the run
+    :param learning_starts: env steps before the first update
+    :param scale: as in :func:`make_model`
+    :param overrides: constructor arguments that win over the preset's, as in :func:`make_model`
+    :return: the counts
+    """
+    spec = PRESETS[preset]
+    kw = {**spec.kwargs, **overrides}
+    n_critics = int(spec.policy_kwargs.get("n_critics", 2))
+    online_steps = max(env_steps - learning_starts, 0)
+    critic_online = online_steps * int(kw.get("gradient_steps", 1)) * int(kw.get("sample_reuse", 1))
+    actor = critic_online // int(kw.get("policy_delay", 1))
+    critic_phase = 0
+    if spec.algo == "speq":
+        freq = int(kw.get("stabilization_freq", max(int(10_000 * scale), 1)))
+        n_updates = int(kw.get("stabilization_steps", max(int(75_000 * scale), 1)))
+        phases = 0 if freq == 0 else sum(1 for k in range(1, env_steps // freq + 1) if k * freq >= learning_starts)
+        mode = kw.get("stabilization_updates", "critic")
+        critic_phase = phases * n_updates if mode != "actor" else 0
+        actor += phases * n_updates if mode != "critic" else 0
+    return GradientCount(critic_online + critic_phase, actor, n_critics)
+
+
+def model_gradient_count(model: SAC) -> GradientCount:
+    """The updates a trained model really made (SB3's SAC: one critic and one actor update per step)."""
+    if isinstance(model, SPEQ):
+        return GradientCount(model.critic_updates, model.actor_updates, model.critic.n_critics)
+    return GradientCount(model._n_updates, model._n_updates, 2)
