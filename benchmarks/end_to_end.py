@@ -37,7 +37,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.threads > 0:
         th.set_num_threads(args.threads)
-    common = dict(learning_starts=args.learning_starts, seed=0, device=args.device)
+    common = {"learning_starts": args.learning_starts, "seed": 0, "device": args.device}
 
     start = time.perf_counter()
     SAC("MlpPolicy", gym.make(args.env), **common).learn(args.steps)  # type: ignore[arg-type]

@@ -19,6 +19,7 @@ throughput of a batch x hidden x hidden matmul on this machine.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import platform
 import statistics
@@ -152,7 +153,7 @@ def update_flops(obs_dim: int, act_dim: int, hidden: int, batch: int, n_critics:
     """Matmul FLOPs of one critic update: target forward, online forward, backward (weights; inputs
     except the first layer's), for every critic. Elementwise work is not counted."""
     dims = [obs_dim + act_dim, hidden, hidden, 1]
-    forward = sum(2 * batch * a * b for a, b in zip(dims[:-1], dims[1:]))
+    forward = sum(2 * batch * a * b for a, b in itertools.pairwise(dims))
     backward_weights = forward
     backward_inputs = forward - 2 * batch * dims[0] * dims[1]
     return n_critics * (forward + forward + backward_weights + backward_inputs)
@@ -209,10 +210,10 @@ def main() -> None:
         # ``stabilize(n)`` freezes the buffer once per phase (amortised over N = 75,000 updates in
         # real runs); the per-update figure is the steady state, the freeze is reported on its own
         runs = {
-            "reference": lambda n: [reference.update() for _ in range(n)],
-            "sb3_speq": lambda n: model.stabilize(n),
+            "reference": lambda n, ref=reference: [ref.update() for _ in range(n)],
+            "sb3_speq": lambda n, m=model: m.stabilize(n),
         }
-        freeze = statistics.median(timed(lambda n: model.stabilize(0), 1, device) for _ in range(3))
+        freeze = statistics.median(timed(lambda n, m=model: m.stabilize(0), 1, device) for _ in range(3))
         for fn in runs.values():
             fn(20)  # warm-up
         times: dict[str, list[float]] = {k: [] for k in runs}
@@ -239,7 +240,7 @@ def main() -> None:
             "all_sb3_speq_ms": [t * 1e3 for t in times["sb3_speq"]],
         }
         if args.full_phase and name == "humanoid":
-            row["full_phase_75000_s"] = timed(lambda n: model.stabilize(n), 75_000, device) * 75_000
+            row["full_phase_75000_s"] = timed(model.stabilize, 75_000, device) * 75_000
         results.append(row)
 
     print(
