@@ -243,9 +243,8 @@ def main() -> None:
             row["full_phase_75000_s"] = timed(model.stabilize, 75_000, device) * 75_000
         results.append(row)
 
-    print(
-        f"device={device} threads={th.get_num_threads()} torch={th.__version__} cpu={platform.processor() or platform.machine()}"
-    )
+    cpu = platform.processor() or platform.machine()
+    print(f"device={device} threads={th.get_num_threads()} torch={th.__version__} cpu={cpu}")
     print(f"buffer={args.buffer_size} batch={args.batch_size} hidden={args.hidden} dropout={args.dropout}")
     print(f"matmul throughput ({args.batch_size}x{args.hidden}x{args.hidden}): {throughput / 1e9:.1f} GFLOP/s")
     header = "| problem | reference ms | sb3_speq ms | reference upd/s | sb3_speq upd/s | speed-up | limit ms | of limit |"
@@ -257,9 +256,8 @@ def main() -> None:
             f"{r['reference_updates_per_s']:.0f} | {r['sb3_speq_updates_per_s']:.0f} | {r['speedup']:.2f}x | "
             f"{r['limit_ms']:.2f} | {100 * r['fraction_of_limit']:.0f}% |"
         )
-        print(
-            f"  {r['problem']}: phase set-up (buffer freeze + actor pass over {args.buffer_size:,} states) {r['phase_setup_s']:.2f} s"
-        )
+        setup = f"phase set-up (buffer freeze + actor pass over {args.buffer_size:,} states)"
+        print(f"  {r['problem']}: {setup} {r['phase_setup_s']:.2f} s")
         if "full_phase_75000_s" in r:
             print(f"full 75,000-update {r['problem']} phase: {r['full_phase_75000_s']:.1f} s")
     out = {"device": str(device), "threads": th.get_num_threads(), "torch": th.__version__, "args": vars(args)}
