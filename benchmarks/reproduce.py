@@ -1,0 +1,270 @@
+"""
+Reproduce the paper's comparisons: run systems x environments x seeds, one CSV row per evaluation,
+then Table 1, the figures and aggregate metrics (IQM with bootstrap confidence intervals).
+
+    # run (resumable: finished runs are skipped), then report
+    python benchmarks/reproduce.py run --envs Hopper-v5 InvertedDoublePendulum-v5 \\
+        --systems sac droq speq --seeds 0 1 2 --steps 5000 --scale 0.1 --workers 2 --out results/cpu
+    python benchmarks/reproduce.py report --out results/cpu
+
+    # the paper's full settings (300k steps, F = 10k, N = 75k), e.g. on a GPU machine
+    python benchmarks/reproduce.py run --envs Hopper-v5 Walker2d-v5 Ant-v5 Humanoid-v5 \\
+        --systems sac droq redq smr_sac smr_redq speq --seeds 0 1 2 3 4 --steps 300000 --device cuda
+
+    # Figure 3: every system stopped at SPEQ's gradient budget
+    python benchmarks/reproduce.py run --systems sac droq redq speq --budget-of speq --steps 300000 ...
+
+``--scale`` shrinks the random start steps, F, N and the evaluation interval together; ``--steps``
+is the number of env steps itself. Evaluation as in the paper: every 1,000 env steps (scaled), 10
+deterministic episodes on a separate env. Every figure and table is labelled with the scale it ran at.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+#: the paper's order of systems in tables and legends
+ORDER = ["sac", "smr_sac", "droq", "redq", "smr_redq", "speq"]
+FIELDS = [
+    "system",
+    "env",
+    "seed",
+    "scale",
+    "budget_of",
+    "env_steps",
+    "gradient_steps",
+    "wall_seconds",
+    "mean_return",
+    "std_return",
+]
+
+
+def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
+    """Train one (system, env, seed), evaluating as it goes; writes ``<out>/runs/<name>.csv``."""
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_speq.presets import dry_count, make_model, model_gradient_count
+
+    th.set_num_threads(args["threads"])
+    name = f"{system}__{env_id}__{seed}" + (f"__budget-{args['budget_of']}" if args["budget_of"] else "")
+    path = Path(args["out"]) / "runs" / f"{name}.csv"
+    if path.exists():
+        return f"skip {name} (done)"
+    scale = args["scale"]
+    model = make_model(system, env_id, scale=scale, seed=seed, device=args["device"])
+    eval_env = gym.make(env_id)
+    eval_every = max(int(1_000 * scale), 1)
+    budget = None
+    if args["budget_of"]:
+        budget = dry_count(args["budget_of"], args["steps"], learning_starts=model.learning_starts, scale=scale).total
+    rows: list[dict] = []
+    start = time.perf_counter()
+
+    def evaluate() -> None:
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
+        rows.append(
+            {
+                "system": system, "env": env_id, "seed": seed, "scale": scale, "budget_of": args["budget_of"] or "",
+                "env_steps": model.num_timesteps, "gradient_steps": model_gradient_count(model).total,
+                "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(mean), 2),
+                "std_return": round(float(std), 2),
+            }
+        )  # fmt: skip
+
+    class Evaluate(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps % eval_every == 0:
+                evaluate()
+            return budget is None or model_gradient_count(model).total < budget
+
+    max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
+    model.learn(max_steps, callback=Evaluate())
+    if not rows or rows[-1]["env_steps"] != model.num_timesteps:
+        evaluate()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    os.replace(tmp, path)  # a run is done only once its CSV is complete
+    return f"done {name}: return {rows[-1]['mean_return']} after {rows[-1]['env_steps']} steps in {rows[-1]['wall_seconds']} s"
+
+
+def load(out: Path) -> list[dict]:
+    rows = []
+    for path in sorted((out / "runs").glob("*.csv")):
+        with path.open() as f:
+            for row in csv.DictReader(f):
+                for key in ("seed", "env_steps", "gradient_steps"):
+                    row[key] = int(row[key])
+                for key in ("scale", "wall_seconds", "mean_return", "std_return"):
+                    row[key] = float(row[key])
+                rows.append(row)
+    return rows
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% (Agarwal et al., 2021)."""
+    values = np.sort(values)
+    n = len(values)
+    lo, hi = int(np.floor(0.25 * n)), int(np.ceil(0.75 * n))
+    return float(values[lo:hi].mean()) if hi > lo else float(values.mean())
+
+
+def bootstrap_ci(values: np.ndarray, statistic, n_boot: int = 2_000, seed: int = 0) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    """95% percentile bootstrap confidence interval of ``statistic`` over runs."""
+    rng = np.random.default_rng(seed)
+    stats = [statistic(rng.choice(values, size=len(values), replace=True)) for _ in range(n_boot)]
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def report(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = load(out)
+    if not rows:
+        raise SystemExit(f"no finished runs under {out / 'runs'}")
+    figures = out / "figures"
+    figures.mkdir(parents=True, exist_ok=True)
+    main_rows = [r for r in rows if not r["budget_of"]]
+    final: dict[tuple[str, str, int], dict] = {}
+    for r in main_rows:
+        key = (r["system"], r["env"], r["seed"])
+        if key not in final or r["env_steps"] > final[key]["env_steps"]:
+            final[key] = r
+    systems = sorted({k[0] for k in final}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
+    envs = sorted({k[1] for k in final})
+    scales = sorted({r["scale"] for r in rows})
+
+    # Scores are normalised per env by the best final mean over systems, for the aggregate
+    best = {e: max(np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s]) for s in systems
+                   if any(k[1] == e and k[0] == s for k in final)) for e in envs}  # fmt: skip
+    lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(envs)})", ""]
+    lines += ["| system | gradient steps (M) | time (min) | final score mean +- std | normalised IQM [95% CI] | runs |"]
+    lines += ["|---|---|---|---|---|---|"]
+    summary = {}
+    for s in systems:
+        runs = [v for k, v in final.items() if k[0] == s]
+        scores = np.array([v["mean_return"] for v in runs])
+        normalised = np.array([v["mean_return"] / abs(best[v["env"]]) if best[v["env"]] else 0.0 for v in runs])
+        lo, hi = bootstrap_ci(normalised, iqm)
+        summary[s] = {
+            "gradient_steps_m": float(np.mean([v["gradient_steps"] for v in runs]) / 1e6),
+            "minutes": float(np.mean([v["wall_seconds"] for v in runs]) / 60),
+            "score_mean": float(scores.mean()), "score_std": float(scores.std()),
+            "iqm": iqm(normalised), "iqm_ci": [lo, hi], "runs": len(runs),
+        }  # fmt: skip
+        m = summary[s]
+        lines.append(
+            f"| {s} | {m['gradient_steps_m']:.3f} | {m['minutes']:.1f} | {m['score_mean']:.1f} +- {m['score_std']:.1f} | "
+            f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
+        )
+    lines += ["", "Per environment (final score mean +- std over seeds):", ""]
+    lines += ["| system | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    for s in systems:
+        cells = []
+        for e in envs:
+            scores = [v["mean_return"] for k, v in final.items() if k[0] == s and k[1] == e]
+            cells.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f}" if scores else "-")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    (out / "table1.md").write_text("\n".join(lines) + "\n")
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    print("\n".join(lines))
+
+    def curves(x_key: str, selected: list[str], title: str, filename: str, budget: bool = False) -> None:
+        fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.5), squeeze=False)
+        source = [r for r in rows if bool(r["budget_of"]) == budget]
+        for ax, e in zip(axes[0], envs):
+            for s in selected:
+                runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in
+                        sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})]  # fmt: skip
+                runs = [sorted(run, key=lambda r: r["env_steps"]) for run in runs if run]
+                if not runs:
+                    continue
+                n = min(len(run) for run in runs)
+                x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
+                y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
+                ax.plot(x, y.mean(0), label=s)
+                ax.fill_between(x, y.min(0), y.max(0), alpha=0.2)
+            ax.set_title(e)
+            ax.set_xlabel(x_key.replace("_", " "))
+            ax.set_ylabel("mean return")
+            if x_key == "gradient_steps":
+                ax.set_xscale("symlog")
+        axes[0][0].legend(fontsize=8)
+        fig.suptitle(f"{title} (scale {', '.join(map(str, scales))})")
+        fig.tight_layout()
+        fig.savefig(figures / filename, dpi=110)
+        plt.close(fig)
+        print(f"wrote {figures / filename}")
+
+    main_systems = [s for s in ORDER if s in systems]
+    curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
+    curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
+    if any(r["budget_of"] for r in rows):
+        curves("gradient_steps", sorted({r["system"] for r in rows if r["budget_of"]}),
+               "Figure 3: all systems at SPEQ's gradient budget", "figure3_equal_budget.png", budget=True)  # fmt: skip
+    sweep = [s for s in ["droq_utd2", "droq_utd3", "droq_utd9", "droq", "speq"] if s in systems]
+    if len(sweep) > 2:
+        curves("env_steps", sweep, "Figure 4: DroQ UTD sweep against SPEQ", "figure4_droq_utd_sweep.png")
+    ablations = [s for s in ["sac", "speq", "speq_no_dropout", "speq_ensemble", "speq_policy_too", "speq_policy_only"]
+                 if s in systems]  # fmt: skip
+    if any(s.startswith("speq_") for s in ablations):
+        curves("env_steps", ablations, "Ablations", "ablations.png")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train and evaluate (skips finished runs)")
+    run.add_argument("--envs", nargs="+", default=["Hopper-v5"])
+    run.add_argument("--systems", nargs="+", default=["sac", "droq", "speq"])
+    run.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    run.add_argument("--steps", type=int, default=300_000, help="env steps per run")
+    run.add_argument("--scale", type=float, default=1.0, help="shrinks random steps, F, N and the eval interval")
+    run.add_argument("--budget-of", default=None, help="stop every run at this system's gradient budget (Figure 3)")
+    run.add_argument("--eval-episodes", type=int, default=10)
+    run.add_argument("--workers", type=int, default=1)
+    run.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    run.add_argument("--device", default="cpu")
+    run.add_argument("--out", default="benchmarks/results/reproduce")
+    rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
+    rep.add_argument("--out", default="benchmarks/results/reproduce")
+    args = parser.parse_args()
+    out = Path(args.out)
+    if args.command == "report":
+        report(out)
+        return
+    from sb3_speq.presets import PRESETS
+
+    unknown = [s for s in args.systems if s not in PRESETS]
+    if unknown:
+        raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
+    settings = vars(args) | {"out": str(out)}
+    jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
+    if args.workers <= 1:
+        for job in jobs:
+            print(run_one(*job, settings), flush=True)
+    else:
+        with ProcessPoolExecutor(args.workers) as pool:
+            for message in pool.map(run_one, *zip(*jobs), [settings] * len(jobs)):
+                print(message, flush=True)
+
+
+if __name__ == "__main__":
+    main()
