@@ -58,3 +58,20 @@ def test_sparse_dropout_gradient_is_masked() -> None:
     # every weight column receives gradient from the rows where its unit was kept
     kept_rows = (h != 0).sum(dim=0).float()
     th.testing.assert_close(w.grad, kept_rows.expand(8, -1))
+
+
+def test_pool_draws_independent_masks_at_the_right_rate() -> None:
+    from sb3_speq.common.dropout import PositionPool
+
+    pool = PositionPool(numel=5_000, p=0.02, masks_per_draw=16)
+    masks = th.zeros(64, 5_000, dtype=th.bool)
+    for i in range(64):  # four refills
+        positions = pool.next()
+        assert positions.numel() == positions.unique().numel()
+        assert positions.min() >= 0 and positions.max() < 5_000
+        masks[i, positions] = True
+    rate = masks.float().mean().item()
+    assert abs(rate - 0.02) < 5 * math.sqrt(0.02 * 0.98 / masks.numel())
+    # consecutive masks are independent: overlap rate p^2, not p
+    overlap = (masks[1:] & masks[:-1]).float().mean().item()
+    assert abs(overlap - 0.02**2) < 3e-4

@@ -51,7 +51,38 @@ def dropped_positions(numel: int, p: float, device: th.device | str = "cpu") -> 
     return chunks[0] if len(chunks) == 1 else th.cat(chunks)
 
 
-def dropout_(x: th.Tensor, p: float, method: str = "auto") -> float:
+class PositionPool:
+    """
+    Dropped positions for many masks of one size, drawn together.
+
+    One Bernoulli process over ``masks_per_draw * numel`` elements is ``masks_per_draw`` independent
+    masks of ``numel`` elements, so drawing them at once changes nothing in distribution; it replaces
+    a dozen small tensor operations per mask by a list pop, which matters on the hot path (each short
+    serial section between two multithreaded kernels was measured to cost more inside the update
+    than in isolation).
+
+    :param numel: elements per mask
+    :param p: drop probability, in (0, 1)
+    :param device: where to draw
+    :param masks_per_draw: masks drawn together
+    """
+
+    def __init__(self, numel: int, p: float, device: th.device | str = "cpu", masks_per_draw: int = 64):
+        self.numel, self.p, self.device, self.masks_per_draw = numel, p, device, masks_per_draw
+        self._ready: list[th.Tensor] = []
+
+    def next(self) -> th.Tensor:
+        """Positions of the zeros of the next mask (int64, sorted, in ``[0, numel)``)."""
+        if not self._ready:
+            positions = dropped_positions(self.numel * self.masks_per_draw, self.p, self.device)
+            mask_index = th.div(positions, self.numel, rounding_mode="floor")
+            local = positions - mask_index * self.numel
+            counts = th.bincount(mask_index, minlength=self.masks_per_draw).tolist()
+            self._ready = list(th.split(local, counts))[::-1]
+        return self._ready.pop()
+
+
+def dropout_(x: th.Tensor, p: float, method: str = "auto", pool: PositionPool | None = None) -> float:
     """
     Zero each element of ``x`` in place with probability ``p`` and return the inverted-dropout
     scale ``1 / (1 - p)`` that is still to be applied to the kept elements.
@@ -66,14 +97,15 @@ def dropout_(x: th.Tensor, p: float, method: str = "auto") -> float:
         with torch's generator) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, where it is
         measured faster, torch otherwise (on CUDA the dense Philox sampler is fast and needs no host
         synchronisation)
+    :param pool: where the sparse method takes its positions from (drawn in bulk); ``None`` draws
+        them for this mask alone
     :return: the scale ``1 / (1 - p)``
     """
     if p == 0.0:
         return 1.0
     if method == "sparse" or (method == "auto" and x.device.type == "cpu" and p <= SPARSE_MAX_RATE):
-        positions = dropped_positions(x.numel(), p, device=x.device)
-        # ``put_`` takes flat indices on ``x`` itself: filling through ``x.view(-1)`` would make
-        # autograd wrap the in-place op on a view in CopySlices, measured ~0.2 ms per mask
+        positions = pool.next() if pool is not None else dropped_positions(x.numel(), p, device=x.device)
+        # ``put_`` takes flat indices on ``x`` itself, so autograd sees an in-place op on ``x``, not on a view
         x.put_(positions, th.zeros((), dtype=x.dtype, device=x.device).expand(positions.numel()))
     else:
         x.mul_(th.empty_like(x).bernoulli_(1.0 - p))

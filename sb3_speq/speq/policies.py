@@ -16,7 +16,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_speq.common.dropout import dropout_
+from sb3_speq.common.dropout import PositionPool, dropout_
 
 DROPOUT_METHODS = ("auto", "sparse", "torch")
 #: ``nn.LayerNorm``'s default epsilon
@@ -79,6 +79,8 @@ class DropoutEnsembleCritic(BaseModel):
         self.layer_norm = layer_norm
         self.dropout_method = dropout_method
         self.activation = activation_fn()
+        # pre-drawn dropout positions per activation size (randomness, not state: never saved)
+        self._pools: dict[int, PositionPool] = {}
 
         sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
         self.weights = nn.ParameterList()
@@ -93,6 +95,14 @@ class DropoutEnsembleCritic(BaseModel):
             if layer_norm and idx < len(sizes) - 2:
                 self.ln_weights.append(nn.Parameter(th.ones(n_critics, 1, n_out)))
                 self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
+
+    def _pool(self, h: th.Tensor) -> PositionPool | None:
+        if self.dropout_rate == 0.0 or h.device.type != "cpu":
+            return None
+        pool = self._pools.get(h.numel())
+        if pool is None or pool.p != self.dropout_rate:
+            pool = self._pools[h.numel()] = PositionPool(h.numel(), self.dropout_rate, h.device)
+        return pool
 
     @property
     def n_hidden(self) -> int:
@@ -109,7 +119,7 @@ class DropoutEnsembleCritic(BaseModel):
         h = qvalue_input if qvalue_input.dim() == 3 else qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
         for idx in range(self.n_hidden):
             h = th.baddbmm(self.biases[idx], h, self.weights[idx])
-            scale = dropout_(h, self.dropout_rate, self.dropout_method) if self.training else 1.0
+            scale = dropout_(h, self.dropout_rate, self.dropout_method, self._pool(h)) if self.training else 1.0
             if self.layer_norm:
                 # LayerNorm(scale * h, eps) == LayerNorm(h, eps / scale**2): the dropout scale is
                 # applied exactly without another pass over the activations
