@@ -16,7 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
-from stable_baselines3.common.utils import get_parameters_by_name, polyak_update
+from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
@@ -240,11 +240,6 @@ class SPEQ(SAC):
                 f"stabilization_freq must be >= train_freq steps x n_envs ({int(steps)} x {env.num_envs}), "
                 f"got {self.stabilization_freq}"
             )
-
-    def _setup_model(self) -> None:
-        super()._setup_model()
-        self.batch_norm_stats = get_parameters_by_name(self.critic, ["running_"])
-        self.batch_norm_stats_target = get_parameters_by_name(self.critic_target, ["running_"])
 
     # ----------------------------------------------------------------------------------- accounting
 

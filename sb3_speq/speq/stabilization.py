@@ -9,8 +9,8 @@ The actor and the entropy coefficient are not touched.
 
 Two implementations compute this:
 
-- :func:`reference_update`, the update written plainly against SB3's modules (``replay_buffer.sample``,
-  ``actor.action_log_prob``, ``polyak_update``). It works for every buffer, policy and feature
+- :func:`reference_update`, the update written plainly with SB3's pieces (``replay_buffer.sample``, the
+  model's online SAC critic update, ``polyak_update``). It works for every buffer, policy and feature
   extractor SB3 supports and is the yardstick the fast path is tested against.
 - :class:`FastStabilization`, the same computation arranged for speed: the buffer frozen once per phase
   into one tensor on the device (one gather per mini-batch), the frozen actor's Gaussian for every
