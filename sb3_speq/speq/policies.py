@@ -251,8 +251,8 @@ MlpPolicy = SPEQPolicy
 
 class MultiInputPolicy(SPEQPolicy):
     """
-    SPEQ policy for ``Dict`` observation spaces (features from SB3's ``CombinedExtractor``).
-    Same parameters as :class:`SPEQPolicy`.
+    SPEQ policy for ``Dict`` observation spaces: :class:`SPEQPolicy` with SB3's
+    ``CombinedExtractor`` as the default features extractor. Same parameters as :class:`SPEQPolicy`.
     """
 
     def __init__(
@@ -260,43 +260,10 @@ class MultiInputPolicy(SPEQPolicy):
         observation_space: spaces.Space,
         action_space: spaces.Box,
         lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        use_sde: bool = False,
-        log_std_init: float = -3,
-        use_expln: bool = False,
-        clip_mean: float = 2.0,
+        *args: Any,
         features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
-        share_features_extractor: bool = False,
-        dropout_rate: float = 0.01,
-        layer_norm: bool = True,
-        target_dropout: bool = True,
-        dropout_method: str = "auto",
+        **kwargs: Any,
     ):
         super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=net_arch,
-            activation_fn=activation_fn,
-            use_sde=use_sde,
-            log_std_init=log_std_init,
-            use_expln=use_expln,
-            clip_mean=clip_mean,
-            features_extractor_class=features_extractor_class,
-            features_extractor_kwargs=features_extractor_kwargs,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            n_critics=n_critics,
-            share_features_extractor=share_features_extractor,
-            dropout_rate=dropout_rate,
-            layer_norm=layer_norm,
-            target_dropout=target_dropout,
-            dropout_method=dropout_method,
+            observation_space, action_space, lr_schedule, *args, features_extractor_class=features_extractor_class, **kwargs
         )
