@@ -264,6 +264,6 @@ class MultiInputPolicy(SPEQPolicy):
         features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
         **kwargs: Any,
     ):
-        super().__init__(
+        super().__init__(  # type: ignore[misc]
             observation_space, action_space, lr_schedule, *args, features_extractor_class=features_extractor_class, **kwargs
         )
