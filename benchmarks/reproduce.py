@@ -90,7 +90,12 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
     model.learn(max_steps, callback=Evaluate())
-    if not rows or rows[-1]["env_steps"] != model.num_timesteps:
+    # a phase can run after the last step's evaluation (it runs at the end of the rollout): the final
+    # row must describe the final model and every update it made
+    if not rows or (rows[-1]["env_steps"], rows[-1]["gradient_steps"]) != (
+        model.num_timesteps,
+        model_gradient_count(model).total,
+    ):
         evaluate()
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
@@ -145,7 +150,7 @@ def report(out: Path) -> None:
     final: dict[tuple[str, str, int], dict] = {}
     for r in main_rows:
         key = (r["system"], r["env"], r["seed"])
-        if key not in final or r["env_steps"] > final[key]["env_steps"]:
+        if key not in final or r["env_steps"] >= final[key]["env_steps"]:  # the last row of a run wins
             final[key] = r
     systems = sorted({k[0] for k in final}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
     envs = sorted({k[1] for k in final})
