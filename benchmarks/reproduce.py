@@ -204,13 +204,14 @@ def report(out: Path) -> None:
                 n = min(len(run) for run in runs)
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
                 y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-                ax.plot(x, y.mean(0), label=s)
-                ax.fill_between(x, y.min(0), y.max(0), alpha=0.2)
+                keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
+                ax.plot(x[keep], y.mean(0)[keep], label=s)
+                ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2)
             ax.set_title(e)
             ax.set_xlabel(x_key.replace("_", " "))
             ax.set_ylabel("mean return")
             if x_key == "gradient_steps":
-                ax.set_xscale("symlog")
+                ax.set_xscale("log")
         axes[0][0].legend(fontsize=8)
         fig.suptitle(f"{title} (scale {', '.join(map(str, scales))})")
         fig.tight_layout()
