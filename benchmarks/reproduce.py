@@ -160,7 +160,7 @@ def report(out: Path) -> None:
     best = {e: max(np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s]) for s in systems
                    if any(k[1] == e and k[0] == s for k in final)) for e in envs}  # fmt: skip
     lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(envs)})", ""]
-    lines += ["| system | gradient steps (M) | time (min) | final score mean +- std | normalised IQM [95% CI] | runs |"]
+    lines += ["| system | gradient steps | time (min) | final score mean +- std | normalised IQM [95% CI] | runs |"]
     lines += ["|---|---|---|---|---|---|"]
     summary = {}
     for s in systems:
@@ -169,14 +169,14 @@ def report(out: Path) -> None:
         normalised = np.array([v["mean_return"] / abs(best[v["env"]]) if best[v["env"]] else 0.0 for v in runs])
         lo, hi = bootstrap_ci(normalised, iqm)
         summary[s] = {
-            "gradient_steps_m": float(np.mean([v["gradient_steps"] for v in runs]) / 1e6),
+            "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
             "minutes": float(np.mean([v["wall_seconds"] for v in runs]) / 60),
             "score_mean": float(scores.mean()), "score_std": float(scores.std()),
             "iqm": iqm(normalised), "iqm_ci": [lo, hi], "runs": len(runs),
         }  # fmt: skip
         m = summary[s]
         lines.append(
-            f"| {s} | {m['gradient_steps_m']:.3f} | {m['minutes']:.1f} | {m['score_mean']:.1f} +- {m['score_std']:.1f} | "
+            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {m['score_mean']:.1f} +- {m['score_std']:.1f} | "
             f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
         )
     lines += ["", "Per environment (final score mean +- std over seeds):", ""]
