@@ -16,7 +16,7 @@ from sb3_speq import SPEQ  # noqa: E402
 from sb3_speq.zoo import hyperparams_path  # noqa: E402
 
 TINY = ["learning_starts:100", "stabilization_freq:200", "stabilization_steps:30", "policy_kwargs:dict(net_arch=[32])"]
-ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "OMP_NUM_THREADS": "1"}
+ENV = {**os.environ, "SDL_VIDEODRIVER": "dummy", "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg"}
 
 
 def zoo(*args: str, cwd: Path, module: str | None = None) -> subprocess.CompletedProcess:
@@ -61,6 +61,10 @@ def test_enjoy_and_record_video(trained: Path) -> None:
     assert "Mean reward" in result.stdout
     zoo("--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "-n", "50", cwd=trained, module="rl_zoo3.record_video")
     assert list((trained / "logs").rglob("*.mp4"))
+
+
+def test_plot_train(trained: Path) -> None:
+    zoo("plot_train", "--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "-w", "1", cwd=trained)
 
 
 def test_explicit_console_script(tmp_path: Path) -> None:
