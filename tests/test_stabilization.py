@@ -101,8 +101,9 @@ def test_dropout_active_in_target_by_default_and_off_on_request() -> None:
         assert th.equal(model.critic_target.q_values(x), model.critic_target.q_values(x))
 
 
-def test_non_finite_loss_stops_training_and_names_phase_and_update() -> None:
-    model = trained()
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_non_finite_loss_stops_training_and_names_phase_and_update(impl: str) -> None:
+    model = trained(stabilization_impl=impl)
     model.stabilize(3)
     with th.no_grad():
         model.replay_buffer.rewards[5:10] = np.inf  # type: ignore[union-attr]

@@ -21,7 +21,14 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
-from sb3_speq.speq.stabilization import FastStabilization, critic_loss, fast_path_unsupported, min_target_q, reference_update
+from sb3_speq.speq.stabilization import (
+    FastStabilization,
+    NonFiniteLoss,
+    critic_loss,
+    fast_path_unsupported,
+    min_target_q,
+    reference_update,
+)
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
@@ -388,10 +395,10 @@ class SPEQ(SAC):
             impl = "reference"
         fast = FastStabilization(self) if impl == "fast" else None
 
-        # On CPU reading the loss costs nothing, so every update checks it before stepping; on GPU
-        # that would synchronise every update, so losses stay on the device and are checked in blocks.
+        # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
+        # on GPU that would synchronise every update, so losses stay on the device, checked per block.
         check_finite = self.device.type == "cpu"
-        block_size = 1 if check_finite else 500
+        block_size = 500
         losses = th.empty(block_size, device=self.device)
         first_loss = last_loss = float("nan")
         pbar = None
@@ -400,29 +407,36 @@ class SPEQ(SAC):
 
             pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
         done = 0
+        counts_critic = self.stabilization_updates != "actor"
         while done < n_updates:
             block = min(block_size, n_updates - done)
-            for i in range(block):
-                if fast is not None:
-                    losses[i] = fast.update(fast.sample_indices(), check_finite)
-                else:
-                    losses[i] = reference_update(self, check_finite, self.stabilization_updates)
-            values = losses[:block].cpu().numpy()
+            applied, bad_value = block, float("nan")
+            try:
+                for i in range(block):
+                    if fast is not None:
+                        losses[i] = fast.update(fast.sample_indices(), check_finite)
+                    else:
+                        losses[i] = reference_update(self, check_finite, self.stabilization_updates)
+            except NonFiniteLoss as error:
+                applied, bad_value = i, error.value
+            values = losses[:applied].cpu().numpy()
             bad = np.flatnonzero(~np.isfinite(values))
-            if bad.size > 0:
-                self.critic_updates_stabilization += int(bad[0]) if check_finite else block
+            if applied < block or bad.size > 0:
+                # on CPU the bad update was not applied; on GPU the whole block was
+                index = applied if applied < block else int(bad[0])
+                self.critic_updates_stabilization += applied if counts_critic else 0
                 if pbar is not None:
                     pbar.close()
                 raise NonFiniteLossError(
-                    f"critic loss is {values[bad[0]]} in stabilization phase {phase} at update "
-                    f"{done + int(bad[0]) + 1} of {n_updates}; training stopped"
+                    f"critic loss is {bad_value if applied < block else values[index]} in stabilization phase "
+                    f"{phase} at update {done + index + 1} of {n_updates}; training stopped"
                     + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
                 )
             if done == 0:
                 first_loss = float(values[0])
             last_loss = float(values[-1])
             done += block
-            if self.stabilization_updates != "actor":
+            if counts_critic:
                 self.critic_updates_stabilization += block
             if pbar is not None:
                 pbar.update(block)

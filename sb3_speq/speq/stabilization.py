@@ -40,6 +40,14 @@ _CHUNK = 65_536
 _TANH_EPS = 1e-6
 
 
+class NonFiniteLoss(Exception):
+    """Raised by an update, before its optimizer step, when its loss is NaN or infinite."""
+
+    def __init__(self, value: float):
+        super().__init__(value)
+        self.value = value
+
+
 def min_target_q(next_q: th.Tensor, n_target: int | None) -> th.Tensor:
     """
     Clipped double-Q target: the minimum over the target critics, or over a random subset of
@@ -66,7 +74,7 @@ def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "cri
     SAC critic update, ``polyak_update``.
 
     :param model: the SPEQ model whose critics are updated
-    :param check_finite: skip the optimizer step when the loss is not finite
+    :param check_finite: raise :class:`NonFiniteLoss` instead of stepping on a non-finite loss
     :param updates: ``"critic"`` (the paper); the ablations ``"critic_actor"`` and ``"actor"``
         also (or only) update the policy and the entropy coefficient
     :return: the critic loss (detached; 0 for ``"actor"``, which does not update the critics)
@@ -75,9 +83,10 @@ def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "cri
     loss = float("nan")
     if updates in ("critic", "critic_actor"):
         loss = model._critic_update(replay_data, check_finite)
-        if np.isfinite(loss):
-            polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
-    if updates in ("critic_actor", "actor") and (np.isfinite(loss) or updates == "actor"):
+        if check_finite and not np.isfinite(loss):
+            raise NonFiniteLoss(loss)
+        polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
+    if updates in ("critic_actor", "actor"):
         model._actor_update(replay_data, [], [])
         if updates == "actor":
             loss = 0.0
@@ -211,8 +220,8 @@ class FastStabilization:
         One critic update on the rows ``indices``; same computation as :func:`reference_update`.
 
         :param indices: ``(batch,)`` row indices into the frozen buffer
-        :param check_finite: skip the optimizer step when the loss is not finite (synchronises
-            with the device, so the phase turns it off on GPU)
+        :param check_finite: raise :class:`NonFiniteLoss` instead of stepping on a non-finite loss
+            (synchronises with the device, so the phase turns it off on GPU)
         :return: the critic loss (detached, on the device)
         """
         rows = self.table.index_select(0, indices)
@@ -231,7 +240,7 @@ class FastStabilization:
             target_q = rewards + discounts * next_q
         loss = critic_loss(self.critic.q_values(critic_input), target_q)
         if check_finite and not th.isfinite(loss):
-            return loss.detach()
+            raise NonFiniteLoss(loss.item())
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
