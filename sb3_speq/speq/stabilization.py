@@ -128,7 +128,6 @@ class FastStabilization:
         reason = fast_path_unsupported(model)
         if reason is not None:
             raise ValueError(f"the fast stabilization path does not support {reason}")
-        self.model = model
         self.critic: DropoutEnsembleCritic = model.policy.critic
         self.critic_target: DropoutEnsembleCritic = model.policy.critic_target
         self.optimizer = model.critic.optimizer
