@@ -205,14 +205,17 @@ def report(out: Path) -> None:
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
                 y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
                 keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
-                ax.plot(x[keep], y.mean(0)[keep], label=s)
-                ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2)
+                color = f"C{selected.index(s)}"  # one colour per system across panels
+                ax.plot(x[keep], y.mean(0)[keep], label=s, color=color)
+                ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
             ax.set_title(e)
             ax.set_xlabel(x_key.replace("_", " "))
             ax.set_ylabel("mean return")
             if x_key == "gradient_steps":
                 ax.set_xscale("log")
-        axes[0][0].legend(fontsize=8)
+        for ax in axes[0]:
+            if ax.lines:
+                ax.legend(fontsize=8)
         fig.suptitle(f"{title} (scale {', '.join(map(str, scales))})")
         fig.tight_layout()
         fig.savefig(figures / filename, dpi=110)
