@@ -52,9 +52,9 @@ class Preset:
     env_dropout: bool = False
 
 
-def _droq(utd: int) -> Preset:
+def _droq(utd: int, name: str | None = None) -> Preset:
     return Preset(
-        f"droq_utd{utd}" if utd != 20 else "droq",
+        name or f"droq_utd{utd}",
         f"DroQ: dropout + LayerNorm critics, UTD {utd}, actor and alpha once per env step",
         "speq",
         {**_NO_PHASES, "gradient_steps": utd, "policy_delay": utd},
@@ -66,10 +66,8 @@ PRESETS: dict[str, Preset] = {
     p.name: p
     for p in [
         Preset("sac", "SAC at UTD 1 (SB3's SAC)", "sac"),
-        _droq(20),
-        *(_droq(utd) for utd in (2, 3, 9)),
-        Preset("droq_utd20", "DroQ at UTD 20 (the Figure 4 sweep's name for droq)", "speq",
-               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20}, env_dropout=True),
+        _droq(20, "droq"),
+        *(_droq(utd) for utd in (2, 3, 9, 20)),  # the Figure 4 sweep; droq_utd20 is droq
         Preset("redq", "RedQ: 10 plain critics, target from a random 2, UTD 20, actor once per env step", "speq",
                {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2}, _REDQ),
         Preset("smr_sac", "SMR-SAC: each sampled batch reused M = 10 times", "speq",

@@ -48,7 +48,7 @@ def test_train_saves_a_model_speq_loads(trained: Path) -> None:
 def test_conf_file_from_the_user_wins(tmp_path: Path) -> None:
     conf = tmp_path / "mine.yml"
     conf.write_text(
-        "Pendulum-v1:\n  n_timesteps: 150\n  policy: MlpPolicy\n  learning_starts: 50\n"  # keep
+        "Pendulum-v1:\n  n_timesteps: 150\n  policy: MlpPolicy\n  learning_starts: 50\n"
         "  stabilization_freq: 100\n  stabilization_steps: 7\n"
     )
     result = zoo("train", "--algo", "speq", "--env", "Pendulum-v1", "-f", "logs", "--conf-file", str(conf), cwd=tmp_path)
