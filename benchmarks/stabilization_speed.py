@@ -9,7 +9,10 @@ How fast is a stabilization phase? ``model.stabilize(n)`` against a plain refere
     two separate critic modules (``Linear -> Dropout -> LayerNorm -> ReLU``), SB3-style numpy buffer
     sampling, an actor forward pass every update, dropout on in the target, ``torch.optim.Adam``
     defaults and a per-parameter Polyak loop.
-(b) ``sb3_speq``: ``SPEQ.stabilize(n)`` on a model holding the same buffer.
+(b) ``sb3_speq``: ``SPEQ.stabilize(n)`` on a model holding the same buffer, twice: ``eager`` (the
+    written-out update, ``stabilization_compile=False``) and ``compiled`` (``stabilization_compile=True``,
+    what the default ``"auto"`` uses on CPU for phases of 10,000 updates or more, e.g. the paper's
+    75,000). The one-off compilation time is reported on its own.
 
 Both run in the same process with the same thread settings, alternating, ``--repeats`` times; the
 table shows medians. The arithmetic limit is the update's matmul FLOPs divided by the measured
@@ -195,6 +198,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=500, help="updates per timed block")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--full-phase", action="store_true", help="also time one 75,000-update phase (Humanoid)")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled update")
     parser.add_argument("--json", default="benchmarks/results/stabilization_speed.json")
     args = parser.parse_args()
     if args.threads > 0:
@@ -207,59 +211,71 @@ def main() -> None:
         buffer = make_buffer(obs_dim, act_dim, args.buffer_size, seed=0)
         reference = ReferencePhase(buffer, obs_dim, act_dim, args)
         model = make_model(buffer, obs_dim, act_dim, args)
+        model.stabilization_compile = False
+        runs = {"reference": lambda n, ref=reference: [ref.update() for _ in range(n)], "eager": model.stabilize}
         # ``stabilize(n)`` freezes the buffer once per phase (amortised over N = 75,000 updates in
         # real runs); the per-update figure is the steady state, the freeze is reported on its own
-        runs = {
-            "reference": lambda n, ref=reference: [ref.update() for _ in range(n)],
-            "sb3_speq": lambda n, m=model: m.stabilize(n),
-        }
         freeze = statistics.median(timed(lambda n, m=model: m.stabilize(0), 1, device) for _ in range(3))
+        compile_s = float("nan")
+        if not args.no_compile:
+            compiled = make_model(buffer, obs_dim, act_dim, args)
+            compiled.stabilization_compile = True
+            start = time.perf_counter()
+            compiled.stabilize(1)  # the first call compiles (once per process and shape)
+            compile_s = time.perf_counter() - start - freeze
+            runs["compiled"] = compiled.stabilize
         for fn in runs.values():
             fn(20)  # warm-up
         times: dict[str, list[float]] = {k: [] for k in runs}
         for _ in range(args.repeats):
             for key, fn in runs.items():
-                times[key].append(timed(fn, args.updates, device) - (freeze / args.updates if key == "sb3_speq" else 0.0))
+                times[key].append(timed(fn, args.updates, device) - (freeze / args.updates if key != "reference" else 0.0))
         flops = update_flops(obs_dim, act_dim, args.hidden, args.batch_size)
         limit = flops / throughput
-        ref, ours = statistics.median(times["reference"]), statistics.median(times["sb3_speq"])
-        row = {
+        ref = statistics.median(times["reference"])
+        row: dict[str, object] = {
             "problem": name,
             "obs_dim": obs_dim,
             "act_dim": act_dim,
             "reference_ms": ref * 1e3,
-            "sb3_speq_ms": ours * 1e3,
             "reference_updates_per_s": 1 / ref,
-            "sb3_speq_updates_per_s": 1 / ours,
-            "speedup": ref / ours,
             "phase_setup_s": freeze,
+            "compile_s": compile_s,
             "update_gflop": flops / 1e9,
             "limit_ms": limit * 1e3,
-            "fraction_of_limit": limit / ours,
-            "all_reference_ms": [t * 1e3 for t in times["reference"]],
-            "all_sb3_speq_ms": [t * 1e3 for t in times["sb3_speq"]],
         }
+        for key in runs:
+            t = statistics.median(times[key])
+            row[f"{key}_ms"] = t * 1e3
+            row[f"all_{key}_ms"] = [x * 1e3 for x in times[key]]
+            if key != "reference":
+                row[f"{key}_updates_per_s"] = 1 / t
+                row[f"{key}_speedup"] = ref / t
+                # per repeat, the ratio of the two measured side by side
+                row[f"{key}_speedup_paired_median"] = statistics.median(r / x for r, x in zip(times["reference"], times[key]))
+                row[f"{key}_fraction_of_limit"] = limit / t
         if args.full_phase and name == "humanoid":
-            row["full_phase_75000_s"] = timed(model.stabilize, 75_000, device) * 75_000
+            best = runs.get("compiled", model.stabilize)
+            row["full_phase_75000_s"] = timed(best, 75_000, device) * 75_000
         results.append(row)
 
     cpu = platform.processor() or platform.machine()
     print(f"device={device} threads={th.get_num_threads()} torch={th.__version__} cpu={cpu}")
     print(f"buffer={args.buffer_size} batch={args.batch_size} hidden={args.hidden} dropout={args.dropout}")
     print(f"matmul throughput ({args.batch_size}x{args.hidden}x{args.hidden}): {throughput / 1e9:.1f} GFLOP/s")
-    header = "| problem | reference ms | sb3_speq ms | reference upd/s | sb3_speq upd/s | speed-up | limit ms | of limit |"
-    print(header)
-    print("|---|---|---|---|---|---|---|---|")
+    kinds = [k for k in ("eager", "compiled") if f"{k}_ms" in results[0]]
+    print("| problem | reference ms | " + " | ".join(f"{k} ms | {k} speed-up | {k} of limit" for k in kinds) + " | limit ms |")
+    print("|---|---|" + "---|---|---|" * len(kinds) + "---|")
     for r in results:
-        print(
-            f"| {r['problem']} ({r['obs_dim']}/{r['act_dim']}) | {r['reference_ms']:.2f} | {r['sb3_speq_ms']:.2f} | "
-            f"{r['reference_updates_per_s']:.0f} | {r['sb3_speq_updates_per_s']:.0f} | {r['speedup']:.2f}x | "
-            f"{r['limit_ms']:.2f} | {100 * r['fraction_of_limit']:.0f}% |"
-        )
+        cells = [f"{r['problem']} ({r['obs_dim']}/{r['act_dim']})", f"{r['reference_ms']:.2f}"]
+        for k in kinds:
+            cells += [f"{r[f'{k}_ms']:.2f}", f"{r[f'{k}_speedup']:.2f}x", f"{100 * r[f'{k}_fraction_of_limit']:.0f}%"]  # type: ignore[operator]
+        print("| " + " | ".join(cells) + f" | {r['limit_ms']:.2f} |")
+    for r in results:
         setup = f"phase set-up (buffer freeze + actor pass over {args.buffer_size:,} states)"
-        print(f"  {r['problem']}: {setup} {r['phase_setup_s']:.2f} s")
+        print(f"  {r['problem']}: {setup} {r['phase_setup_s']:.2f} s, compilation {r['compile_s']:.1f} s (once)")
         if "full_phase_75000_s" in r:
-            print(f"full 75,000-update {r['problem']} phase: {r['full_phase_75000_s']:.1f} s")
+            print(f"  full 75,000-update {r['problem']} phase: {r['full_phase_75000_s']:.1f} s")
     out = {"device": str(device), "threads": th.get_num_threads(), "torch": th.__version__, "args": vars(args)}
     out.update({"matmul_gflops": throughput / 1e9, "results": results})
     Path(args.json).parent.mkdir(parents=True, exist_ok=True)

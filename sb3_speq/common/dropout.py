@@ -69,17 +69,19 @@ class PositionPool:
 
     def __init__(self, numel: int, p: float, device: th.device | str = "cpu", masks_per_draw: int = 64):
         self.numel, self.p, self.device, self.masks_per_draw = numel, p, device, masks_per_draw
-        self._ready: list[th.Tensor] = []
+        self._bounds = th.arange(1, masks_per_draw + 1, device=device) * numel
+        self._ready: list[tuple[th.Tensor, int]] = []
 
     def next(self) -> th.Tensor:
         """Positions of the zeros of the next mask (int64, sorted, in ``[0, numel)``)."""
         if not self._ready:
             positions = dropped_positions(self.numel * self.masks_per_draw, self.p, self.device)
-            mask_index = th.div(positions, self.numel, rounding_mode="floor")
-            local = positions - mask_index * self.numel
-            counts = th.bincount(mask_index, minlength=self.masks_per_draw).tolist()
-            self._ready = list(th.split(local, counts))[::-1]
-        return self._ready.pop()
+            # positions are sorted: mask i holds those in [i * numel, (i + 1) * numel)
+            ends = th.searchsorted(positions, self._bounds).tolist()
+            starts = [0, *ends[:-1]]
+            self._ready = [(positions[a:b], i) for i, (a, b) in enumerate(zip(starts, ends))][::-1]
+        chunk, index = self._ready.pop()
+        return chunk - index * self.numel if index else chunk
 
 
 def dropout_(x: th.Tensor, p: float, method: str = "auto", pool: PositionPool | None = None) -> float:

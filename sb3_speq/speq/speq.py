@@ -19,18 +19,14 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, min_target_q
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
-from sb3_speq.speq.stabilization import (
-    FastStabilization,
-    NonFiniteLoss,
-    critic_loss,
-    fast_path_unsupported,
-    min_target_q,
-    reference_update,
-)
+from sb3_speq.speq.stabilization import FastStabilization, fast_path_unsupported, reference_update
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
+#: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
+COMPILE_MIN_UPDATES = 10_000
 
 STABILIZATION_IMPLS = ("fast", "reference")
 STABILIZATION_UPDATES = ("critic", "critic_actor", "actor")
@@ -91,6 +87,11 @@ class SPEQ(SAC):
     :param stabilization_steps: the paper's N: critic updates per phase
     :param stabilization_impl: ``"fast"`` (default) or ``"reference"``: two implementations of the
         same phase update; the reference one is plain SB3 code kept to test the fast one against
+    :param stabilization_compile: run the phase update compiled with ``torch.compile`` (same
+        computation, fused loops; about 1.3x faster on CPU, see docs/performance.md): ``True``,
+        ``False``, or ``"auto"`` (default): on CPU for phases of at least 10,000 updates, where the
+        few seconds of compilation (once per process) pay for themselves. Falls back to the eager
+        update, with a warning, when compilation fails (e.g. no C++ compiler)
     :param stabilization_updates: what a phase updates: ``"critic"`` (the paper), or the
         supplementary ablations ``"critic_actor"`` (the policy and alpha too) and ``"actor"`` (only
         the policy and alpha); the ablations use the reference update
@@ -144,6 +145,7 @@ class SPEQ(SAC):
         stabilization_freq: int = 10_000,
         stabilization_steps: int = 75_000,
         stabilization_impl: str = "fast",
+        stabilization_compile: bool | str = "auto",
         stabilization_updates: str = "critic",
         policy_delay: int = 1,
         sample_reuse: int = 1,
@@ -167,6 +169,8 @@ class SPEQ(SAC):
         _check_int("learning_starts", learning_starts, 0)
         if stabilization_impl not in STABILIZATION_IMPLS:
             raise ValueError(f"stabilization_impl must be one of {STABILIZATION_IMPLS}, got {stabilization_impl!r}")
+        if stabilization_compile not in (True, False, "auto"):
+            raise ValueError(f"stabilization_compile must be True, False or 'auto', got {stabilization_compile!r}")
         if actor_q_reduction not in ACTOR_Q_REDUCTIONS:
             raise ValueError(f"actor_q_reduction must be one of {ACTOR_Q_REDUCTIONS}, got {actor_q_reduction!r}")
         if n_target_critics is not None:
@@ -190,6 +194,7 @@ class SPEQ(SAC):
         self.stabilization_freq = int(stabilization_freq)
         self.stabilization_steps = int(stabilization_steps)
         self.stabilization_impl = stabilization_impl
+        self.stabilization_compile = stabilization_compile
         self.stabilization_updates = stabilization_updates
         self.policy_delay = policy_delay
         self.sample_reuse = sample_reuse
@@ -372,7 +377,8 @@ class SPEQ(SAC):
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
         :return: the phase's statistics: ``updates``, ``seconds``, ``critic_loss_start``,
-            ``critic_loss_end``
+            ``critic_loss_end``, ``compiled`` (1.0 when the update ran compiled, see
+            ``stabilization_compile``)
         """
         _check_int("n_updates", n_updates, 0)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
@@ -393,7 +399,10 @@ class SPEQ(SAC):
                 print(f"SPEQ: stabilization uses the reference path ({reason})")
                 self._warned_fallback = True
             impl = "reference"
-        fast = FastStabilization(self) if impl == "fast" else None
+        compiled = self.stabilization_compile is True or (
+            self.stabilization_compile == "auto" and self.device.type == "cpu" and n_updates >= COMPILE_MIN_UPDATES
+        )
+        fast = FastStabilization(self, compile=compiled) if impl == "fast" else None
 
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
         # on GPU that would synchronise every update, so losses stay on the device, checked per block.
@@ -406,40 +415,46 @@ class SPEQ(SAC):
             from tqdm.rich import tqdm
 
             pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
-        done = 0
-        counts_critic = self.stabilization_updates != "actor"
-        while done < n_updates:
-            block = min(block_size, n_updates - done)
-            applied, bad_value = block, float("nan")
-            try:
-                for i in range(block):
-                    if fast is not None:
-                        losses[i] = fast.update(fast.sample_indices(), check_finite)
-                    else:
-                        losses[i] = reference_update(self, check_finite, self.stabilization_updates)
-            except NonFiniteLoss as error:
-                applied, bad_value = i, error.value
-            values = losses[:applied].cpu().numpy()
-            bad = np.flatnonzero(~np.isfinite(values))
-            if applied < block or bad.size > 0:
-                # on CPU the bad update was not applied; on GPU the whole block was
-                index = applied if applied < block else int(bad[0])
-                self.critic_updates_stabilization += applied if counts_critic else 0
+        try:
+            done = 0
+            counts_critic = self.stabilization_updates != "actor"
+            while done < n_updates:
+                block = min(block_size, n_updates - done)
+                applied, bad_value = block, float("nan")
+                try:
+                    for i in range(block):
+                        if fast is not None:
+                            losses[i] = fast.update(fast.sample_indices(), check_finite)
+                        else:
+                            losses[i] = reference_update(self, check_finite, self.stabilization_updates)
+                except NonFiniteLoss as error:
+                    applied, bad_value = i, error.value
+                values = losses[:applied].cpu().numpy()
+                bad = np.flatnonzero(~np.isfinite(values))
+                if applied < block or bad.size > 0:
+                    # on CPU the bad update was not applied; on GPU the whole block was
+                    index = applied if applied < block else int(bad[0])
+                    self.critic_updates_stabilization += applied if counts_critic else 0
+                    if pbar is not None:
+                        pbar.close()
+                    raise NonFiniteLossError(
+                        f"critic loss is {bad_value if applied < block else values[index]} in stabilization phase "
+                        f"{phase} at update {done + index + 1} of {n_updates}; training stopped"
+                        + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
+                    )
+                if done == 0:
+                    first_loss = float(values[0])
+                last_loss = float(values[-1])
+                done += block
+                if counts_critic:
+                    self.critic_updates_stabilization += block
                 if pbar is not None:
-                    pbar.close()
-                raise NonFiniteLossError(
-                    f"critic loss is {bad_value if applied < block else values[index]} in stabilization phase "
-                    f"{phase} at update {done + index + 1} of {n_updates}; training stopped"
-                    + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
-                )
-            if done == 0:
-                first_loss = float(values[0])
-            last_loss = float(values[-1])
-            done += block
-            if counts_critic:
-                self.critic_updates_stabilization += block
-            if pbar is not None:
-                pbar.update(block)
+                    pbar.update(block)
+        finally:
+            # whether the phase really ran compiled (compilation can fail and fall back)
+            compiled = fast is not None and fast.fused is not None and fast.fused.compiled is not None
+            if fast is not None:
+                fast.close()
         if pbar is not None:
             pbar.close()
         self.policy.set_training_mode(False)
@@ -451,17 +466,20 @@ class SPEQ(SAC):
             "seconds": seconds,
             "critic_loss_start": first_loss,
             "critic_loss_end": last_loss,
+            "compiled": float(compiled),
         }
         self.logger.record("speq/phase_updates", n_updates)
         self.logger.record("speq/phase_seconds", seconds)
         self.logger.record("speq/phase_updates_per_second", n_updates / seconds if seconds > 0 else 0.0)
         self.logger.record("speq/phase_critic_loss_start", first_loss)
         self.logger.record("speq/phase_critic_loss_end", last_loss)
+        self.logger.record("speq/phase_compiled", int(compiled))
         self._record_counters()
         if self.verbose >= 1:
             print(
                 f"SPEQ stabilization phase {phase}: {n_updates} critic updates in {seconds:.1f} s "
-                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g})",
+                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g}"
+                + (", compiled)" if compiled else ")"),
                 file=sys.stdout,
             )
         return stats

@@ -29,6 +29,8 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import polyak_update
 
+from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
+from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, squashed_sample, target_subset, td_target
 from sb3_speq.speq.policies import DropoutEnsembleCritic
 
 if TYPE_CHECKING:
@@ -36,36 +38,6 @@ if TYPE_CHECKING:
 
 #: states per forward pass when precomputing features and the actor's distribution
 _CHUNK = 65_536
-#: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
-_TANH_EPS = 1e-6
-
-
-class NonFiniteLoss(Exception):
-    """Raised by an update, before its optimizer step, when its loss is NaN or infinite."""
-
-    def __init__(self, value: float):
-        super().__init__(value)
-        self.value = value
-
-
-def min_target_q(next_q: th.Tensor, n_target: int | None) -> th.Tensor:
-    """
-    Clipped double-Q target: the minimum over the target critics, or over a random subset of
-    ``n_target`` of them (RedQ's in-target minimisation) when given.
-
-    :param next_q: ``(n_critics, batch, 1)`` target Q-values
-    :param n_target: size of the random subset, ``None`` for all critics
-    :return: ``(batch, 1)``
-    """
-    if n_target is not None and n_target < next_q.shape[0]:
-        subset = th.randperm(next_q.shape[0], device=next_q.device)[:n_target]
-        next_q = next_q.index_select(0, subset)
-    return next_q.min(dim=0).values
-
-
-def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
-    """Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss)."""
-    return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
 
 
 def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "critic") -> th.Tensor:
@@ -122,9 +94,10 @@ class FastStabilization:
     ``s'`` and ``c = -sum(log sigma) - A/2 log(2 pi)`` the constant part of its log-density.
 
     :param model: the SPEQ model; its replay buffer, actor and entropy coefficient are read once
+    :param compile: run the update compiled with ``torch.compile`` (see :mod:`sb3_speq.speq.fused`)
     """
 
-    def __init__(self, model: SPEQ):
+    def __init__(self, model: SPEQ, compile: bool = False):
         reason = fast_path_unsupported(model)
         if reason is not None:
             raise ValueError(f"the fast stabilization path does not support {reason}")
@@ -145,9 +118,27 @@ class FastStabilization:
         self.table, self.widths = self._freeze(model)
         self.action_dim = self.widths[1]
         self.input_dim = self.widths[0] + self.widths[1]
+        #: the written-out forward/backward pass (:mod:`sb3_speq.speq.fused`) when the critics allow it
+        self.fused: FusedCriticUpdate | None = None
+        self.fused_unsupported = fused_unsupported(self.critic, self.critic_target)
+        if self.fused_unsupported is None:
+            self.fused = FusedCriticUpdate(
+                self.critic,
+                self.critic_target,
+                self.optimizer,
+                self.tau,
+                target_dropout=self.critic_target.training,
+                compile=compile,
+            )
+
+    def close(self) -> None:
+        """End of the phase: release what the fused update holds (call once, also after an error)."""
+        if self.fused is not None:
+            self.fused.close()
+            self.fused = None
 
     @th.no_grad()
-    def _freeze(self, model: SPEQ) -> tuple[th.Tensor, list[int]]:
+    def _freeze(self, model: SPEQ) -> tuple[th.Tensor, tuple[int, ...]]:
         buffer = model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
         length, vec_normalize = self.upper_bound, model._vec_normalize_env
@@ -197,7 +188,7 @@ class FastStabilization:
                 )
             )
         action_dim = mean.shape[1]
-        widths = [features.shape[1], action_dim, 1, 1, next_features.shape[1], action_dim, action_dim, 1]
+        widths = (features.shape[1], action_dim, 1, 1, next_features.shape[1], action_dim, action_dim, 1)
         return th.cat(columns) if len(columns) > 1 else columns[0], widths
 
     def sample_indices(self) -> th.Tensor:
@@ -224,19 +215,16 @@ class FastStabilization:
         :return: the critic loss (detached, on the device)
         """
         rows = self.table.index_select(0, indices)
+        noise = th.randn(self.batch_size, self.action_dim, device=self.device)
+        subset = target_subset(self.critic.n_critics, self.n_target, self.device)
+        if self.fused is not None:
+            return self.fused.update(rows, self.widths, noise, self.ent_coef, subset, check_finite)
         critic_input = rows[:, : self.input_dim]
         _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(self.widths, dim=1)
         with th.no_grad():
-            noise = th.randn(self.batch_size, self.action_dim, device=self.device)
-            next_actions = th.tanh(mean + std * noise)
-            next_log_prob = (
-                log_density_const
-                - 0.5 * noise.pow(2).sum(dim=1, keepdim=True)
-                - th.log(1 - next_actions.pow(2) + _TANH_EPS).sum(dim=1, keepdim=True)
-            )
+            next_actions, next_log_prob = squashed_sample(mean, std, log_density_const, noise)
             next_q = self.critic_target.q_values(th.cat([next_features, next_actions], dim=1))
-            next_q = min_target_q(next_q, self.n_target) - self.ent_coef * next_log_prob
-            target_q = rewards + discounts * next_q
+            target_q = td_target(rewards, discounts, next_q, next_log_prob, self.ent_coef, subset)
         loss = critic_loss(self.critic.q_values(critic_input), target_q)
         if check_finite and not th.isfinite(loss):
             raise NonFiniteLoss(loss.item())

@@ -1,0 +1,90 @@
+"""The pieces of SAC's critic update that the online update, the reference phase and the fast phase share."""
+
+from __future__ import annotations
+
+import torch as th
+
+#: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
+TANH_EPS = 1e-6
+
+
+class NonFiniteLoss(Exception):
+    """Raised by an update, before its optimizer step, when its loss is NaN or infinite."""
+
+    def __init__(self, value: float):
+        super().__init__(value)
+        self.value = value
+
+
+def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th.Tensor | None:
+    """
+    RedQ's in-target minimisation: a random subset of ``n_target`` of the ``n_critics`` target
+    critics, drawn anew for every update; ``None`` when the minimum is over all of them.
+    """
+    if n_target is None or n_target >= n_critics:
+        return None
+    return th.randperm(n_critics, device=device)[:n_target]
+
+
+def min_target_q(next_q: th.Tensor, n_target: int | None, subset: th.Tensor | None = None) -> th.Tensor:
+    """
+    Clipped double-Q target: the minimum over the target critics, or over a random subset of
+    ``n_target`` of them (RedQ's in-target minimisation) when given.
+
+    :param next_q: ``(n_critics, batch, 1)`` target Q-values
+    :param n_target: size of the random subset, ``None`` for all critics
+    :param subset: the subset itself, already drawn (then ``n_target`` is ignored)
+    :return: ``(batch, 1)``
+    """
+    if subset is None:
+        subset = target_subset(next_q.shape[0], n_target, next_q.device)
+    if subset is not None:
+        next_q = next_q.index_select(0, subset)
+    return next_q.min(dim=0).values
+
+
+def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
+    """Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss)."""
+    return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
+
+
+def squashed_sample(
+    mean: th.Tensor, std: th.Tensor, log_density_const: th.Tensor, noise: th.Tensor
+) -> tuple[th.Tensor, th.Tensor]:
+    """
+    ``a = tanh(mean + std * noise)`` and its log-density, as SB3's squashed diagonal Gaussian
+    computes them, from the Gaussian's parameters and the constant part of its log-density
+    ``-sum(log std) - A/2 log(2 pi)``.
+
+    :return: actions ``(batch, A)`` and log-probabilities ``(batch, 1)``
+    """
+    actions = th.tanh(mean + std * noise)
+    log_prob = (
+        log_density_const
+        - 0.5 * noise.pow(2).sum(dim=1, keepdim=True)
+        - th.log(1 - actions.pow(2) + TANH_EPS).sum(dim=1, keepdim=True)
+    )
+    return actions, log_prob
+
+
+def td_target(
+    rewards: th.Tensor,
+    discounts: th.Tensor,
+    next_q: th.Tensor,
+    next_log_prob: th.Tensor,
+    ent_coef: th.Tensor,
+    subset: th.Tensor | None,
+) -> th.Tensor:
+    """
+    The soft TD target ``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``.
+
+    :param rewards: ``(batch, 1)``
+    :param discounts: ``gamma (1 - d)``, ``(batch, 1)``
+    :param next_q: ``(n_critics, batch, 1)`` target Q-values at ``(s', a')``
+    :param next_log_prob: ``(batch, 1)``
+    :param ent_coef: alpha
+    :param subset: target critics to take the minimum over (``None``: all)
+    """
+    if subset is not None:
+        next_q = next_q.index_select(0, subset)
+    return rewards + discounts * (next_q.min(dim=0).values - ent_coef * next_log_prob)
