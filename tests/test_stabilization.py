@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 import torch as th
@@ -56,11 +59,28 @@ def test_targets_are_polyak_averages_of_the_critics() -> None:
         th.testing.assert_close(online, target)
 
 
+def same_start(model: SPEQ) -> Callable[[], None]:
+    """A function that puts the model's networks and optimizers back to their state now."""
+    policy = copy.deepcopy(model.policy.state_dict())
+    optimizers = [(opt, copy.deepcopy(opt.state_dict())) for opt in (model.critic.optimizer, model.actor.optimizer)]
+
+    def restore() -> None:
+        model.policy.load_state_dict(policy)
+        for opt, state in optimizers:
+            # a copy each time: load_state_dict keeps the given tensors, which the next steps change
+            opt.load_state_dict(copy.deepcopy(state))
+
+    return restore
+
+
 def test_fast_path_matches_reference_without_dropout() -> None:
-    # Same seed, same buffer: the two implementations draw the same batches and the same noise.
+    # Same state, seed and buffer: the two implementations draw the same batches and the same noise.
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+    restore = same_start(model)
     results = []
     for impl in ("reference", "fast"):
-        model = trained(stabilization_impl=impl, policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+        restore()
+        model.stabilization_impl = impl
         np.random.seed(123)
         th.manual_seed(123)
         stats = model.stabilize(300)
@@ -75,17 +95,52 @@ def test_fast_path_matches_reference_without_dropout() -> None:
 def test_fast_path_matches_reference_with_several_envs() -> None:
     from stable_baselines3.common.env_util import make_vec_env
 
+    env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
+    model = SPEQ(
+        "MlpPolicy", env, **tiny_kwargs(stabilization_freq=0, policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+    )
+    model.learn(200)
+    restore = same_start(model)
     losses = []
     for impl in ("reference", "fast"):
-        env = make_vec_env("Pendulum-v1", n_envs=2, seed=0)
-        model = SPEQ("MlpPolicy", env, **tiny_kwargs(stabilization_freq=0, stabilization_impl=impl))
-        model.policy_kwargs["dropout_rate"] = 0.0
-        model.critic.dropout_rate = model.critic_target.dropout_rate = 0.0
-        model.learn(200)
+        restore()
+        model.stabilization_impl = impl
         np.random.seed(7)
         th.manual_seed(7)
         losses.append(model.stabilize(50)["critic_loss_end"])
     assert losses[1] == pytest.approx(losses[0], rel=1e-3)
+
+
+def test_online_fused_update_matches_autograd() -> None:
+    """Online training (train()) with the written-out critic update against SB3-style autograd."""
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+    restore = same_start(model)
+    start = snapshot(model.policy)
+    results = []
+    for impl in ("reference", "fast"):
+        restore()
+        model.stabilization_impl = impl  # "reference" also keeps online training on autograd
+        np.random.seed(5)
+        th.manual_seed(5)
+        model.train(gradient_steps=10, batch_size=model.batch_size)
+        assert (model._fused_online is not None) == (impl == "fast")
+        results.append([p.detach().clone() for p in model.policy.parameters()])
+        model._release_online_fused()
+    # float rounding (a different summation order) grows slowly through Adam's normalisation; an
+    # error in the update (one Adam step is 3e-4 here) would show at once
+    for a, b in zip(*results):
+        th.testing.assert_close(a, b, rtol=1e-3, atol=3e-5)
+        assert float((a - b).abs().mean()) < 1e-5
+    assert all(not th.equal(a, b) for a, b in zip(start, results[1]))  # every network was trained
+
+
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_online_targets_are_polyak_averages(impl: str) -> None:
+    model = trained(tau=0.3, stabilization_impl=impl)
+    target_before = snapshot(model.critic_target)
+    model.train(gradient_steps=1, batch_size=model.batch_size)
+    for old, critic, target in zip(target_before, model.critic.parameters(), model.critic_target.parameters()):
+        th.testing.assert_close(target, 0.7 * old + 0.3 * critic)
 
 
 def test_dropout_active_in_target_by_default_and_off_on_request() -> None:

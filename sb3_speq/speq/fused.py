@@ -224,6 +224,7 @@ class FusedCriticUpdate:
         if reason is not None:
             raise ValueError(f"the fused critic update does not support {reason}")
         self.critic, self.critic_target, self.optimizer, self.tau = critic, critic_target, optimizer, tau
+        self.target_dropout = target_dropout
         self.n_critics = c = critic.n_critics
         self.n_hidden = critic.n_hidden
         self.layer_norm = critic.layer_norm
@@ -262,6 +263,7 @@ class FusedCriticUpdate:
         for param, grad in zip(self.params, self.grads):
             param.grad = grad
         self._adam_lists = self._fused_adam_lists()
+        self._pointers = [p.data_ptr() for p in self.params + self.target_params]
 
         # what the compiled step takes besides the batch: keep-masks (reused buffers) and, per
         # critic of the stack, the LayerNorm epsilon and the inverted-dropout scale
@@ -281,6 +283,23 @@ class FusedCriticUpdate:
             param.data, target_param.data = stack[: self.n_critics], stack[self.n_critics :]
             stacks.append(stack)
         return stacks
+
+    def valid_for(self, optimizer: th.optim.Optimizer, target_dropout: bool) -> bool:
+        """
+        Whether this update still trains the modules' parameters: they still alias the stack (moving
+        the policy to another device, for one, replaces them), with the same optimizer and dropout
+        settings. Kept between online updates, it is checked before each use.
+        """
+        return (
+            optimizer is self.optimizer
+            and target_dropout == self.target_dropout
+            and all(p.data_ptr() == ptr for p, ptr in zip(self.params + self.target_params, self._pointers))
+            and all(p.grad is g for p, g in zip(self.params, self.grads))
+        )
+
+    def refresh_optimizer_state(self) -> None:
+        """Re-read the optimizer's state tensors (loading an optimizer state replaces them)."""
+        self._adam_lists = self._fused_adam_lists()
 
     def close(self) -> None:
         """End of the phase: every parameter owns its storage again, gradients are released."""
@@ -468,6 +487,7 @@ class FusedCriticUpdate:
         target_input: th.Tensor,
         td_target: Callable[[th.Tensor], th.Tensor],
         check_finite: bool,
+        polyak: bool = True,
     ) -> th.Tensor:
         """
         One critic update, eager.
@@ -477,6 +497,8 @@ class FusedCriticUpdate:
         :param td_target: maps the target critics' ``(n_critics, batch, 1)`` Q-values to the
             ``(batch, 1)`` TD target
         :param check_finite: raise before any parameter changes when the loss is not finite
+        :param polyak: Polyak-update the targets after the step (online, every
+            ``target_update_interval`` updates; in phases, always)
         :return: the loss (0-dim tensor on the device)
         """
         c, batch = self.n_critics, online_input.shape[0]
@@ -538,5 +560,6 @@ class FusedCriticUpdate:
                     grad = th.bmm(grad, self.online_weights_t[idx])
 
             self._optimizer_step(self.grads)
-            th._foreach_lerp_(self.target_params, self.params, self.tau)
+            if polyak:
+                th._foreach_lerp_(self.target_params, self.params, self.tau)
         return loss

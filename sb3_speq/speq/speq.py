@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
 from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, min_target_q
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
@@ -118,6 +119,8 @@ class SPEQ(SAC):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SPEQPolicy
+    #: the online written-out critic update, kept between updates (see ``_online_fused_update``)
+    _fused_online: FusedCriticUpdate | None = None
 
     def __init__(
         self,
@@ -293,6 +296,7 @@ class SPEQ(SAC):
         """
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
+        self._fused_online = self._online_fused_update()
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
@@ -307,14 +311,14 @@ class SPEQ(SAC):
                 if self.use_sde:
                     self.actor.reset_noise()
                 ent_coefs.append(self.current_ent_coef().item())
-                critic_losses.append(self._critic_update(replay_data))
+                polyak = gradient_step % self.target_update_interval == 0
+                critic_losses.append(self._critic_update(replay_data, polyak=polyak))
                 if not np.isfinite(critic_losses[-1]):
                     raise NonFiniteLossError(f"online critic loss is {critic_losses[-1]} at timestep {self.num_timesteps}")
                 self.critic_updates_online += 1
                 if self.critic_updates_online % self.policy_delay == 0:
                     self._actor_update(replay_data, actor_losses, ent_coef_losses)
-                if gradient_step % self.target_update_interval == 0:
-                    polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+                if polyak:
                     polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         self._n_updates += gradient_steps
@@ -327,12 +331,69 @@ class SPEQ(SAC):
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_counters()
 
-    def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True) -> float:
-        """One SAC critic update on a batch; skips the step and returns the loss if it is not finite."""
+    def _online_fused_update(self) -> FusedCriticUpdate | None:
+        """
+        The written-out critic update (:mod:`sb3_speq.speq.fused`) for online training, kept between
+        updates and rebuilt when it no longer matches the policy; ``None`` where it does not apply
+        (``stabilization_impl="reference"``, a features extractor with parameters, a critic it
+        cannot write out).
+        """
+        fused = self._fused_online
+        target_dropout = self.critic_target.training
+        if fused is not None and fused.valid_for(self.critic.optimizer, target_dropout):
+            fused.refresh_optimizer_state()
+            return fused
+        self._release_online_fused()
+        critic, critic_target = self.policy.critic, self.policy.critic_target
+        if self.stabilization_impl != "fast" or fused_unsupported(critic, critic_target) is not None:
+            return None
+        for module in (critic, critic_target):
+            if any(True for _ in module.features_extractor.parameters()):
+                return None
+        self._fused_online = FusedCriticUpdate(
+            critic, critic_target, critic.optimizer, self.tau, target_dropout=target_dropout
+        )
+        return self._fused_online
+
+    def _release_online_fused(self) -> None:
+        """The parameters own their storage again (end of learn(), before save() and phases)."""
+        if self._fused_online is not None:
+            self._fused_online.close()
+        self._fused_online = None
+
+    def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True, polyak: bool = False) -> float:
+        """
+        One SAC critic update on a batch, and the Polyak step of the targets if ``polyak``; skips
+        both and returns the loss if it is not finite.
+        """
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         ent_coef = self.current_ent_coef()
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
+        fused = self._fused_online
+        if fused is not None:
+            with th.no_grad():
+                features = self.critic.extract_features(replay_data.observations, self.critic.features_extractor)
+                next_features = self.critic_target.extract_features(
+                    replay_data.next_observations, self.critic_target.features_extractor
+                )
+
+            def td_target(next_q: th.Tensor) -> th.Tensor:
+                next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
+                return replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
+
+            try:
+                loss_tensor = fused.update_eager(
+                    th.cat([features, replay_data.actions], dim=1),
+                    th.cat([next_features, next_actions], dim=1),
+                    td_target,
+                    check_finite,
+                    polyak=polyak,
+                )
+            except NonFiniteLoss as error:
+                return error.value
+            return loss_tensor.item()
+        with th.no_grad():
             next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
             next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
             target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
@@ -343,6 +404,9 @@ class SPEQ(SAC):
         self.critic.optimizer.zero_grad()
         loss.backward()
         self.critic.optimizer.step()
+        if polyak:
+            with th.no_grad():  # SB3's polyak_update, as one foreach kernel
+                th._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
         return value
 
     def _actor_update(self, replay_data: ReplayBufferSamples, actor_losses: list[float], ent_coef_losses: list[float]) -> None:
@@ -362,7 +426,9 @@ class SPEQ(SAC):
         actor_loss = (ent_coef * log_prob - q_pi).mean()
         actor_losses.append(actor_loss.item())
         self.actor.optimizer.zero_grad()
-        actor_loss.backward()
+        # gradients for the actor only: the critics' weight gradients of this loss are never used
+        # (SB3 computes and then discards them), so they are not computed
+        actor_loss.backward(inputs=self._actor_params)
         self.actor.optimizer.step()
         self.actor_updates += 1
 
@@ -390,6 +456,7 @@ class SPEQ(SAC):
         if self.stabilization_updates == "critic":
             self.actor.set_training_mode(False)
 
+        self._release_online_fused()  # the phase stacks the critics itself
         impl = self.stabilization_impl
         reason = fast_path_unsupported(self) if impl == "fast" else None
         if impl == "fast" and self.stabilization_updates != "critic":
@@ -506,22 +573,39 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        try:
+            return super().learn(
+                total_timesteps=total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name,
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._release_online_fused()
+
+    def save(self, *args: Any, **kwargs: Any) -> None:
+        self._release_online_fused()  # every parameter in its own storage, as SB3 saves them
+        super().save(*args, **kwargs)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
         if self.env is not None:
             self._check_schedule(self.env)
 
+    def _setup_model(self) -> None:
+        super()._setup_model()
+        self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
+        self._fused_online = None
+        if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
+            # SB3's Adam for log(alpha), as one fused kernel (same update rule)
+            self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
+
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_warned_fallback"]
+        # parameter lists and the online fused update are rebuilt from the policy, never saved
+        excluded = ["_warned_fallback", "_actor_params", "_fused_online"]
+        return [*super()._excluded_save_params(), *excluded]
 
 
 __all__ = ["SPEQ", "NonFiniteLossError"]
