@@ -7,7 +7,7 @@ nav:
   - SPEQ: speq.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
-  - Reproducing the paper: reproduce.md
+  - Reproducing the paper: results.md
 markdown_extensions:
   - tables
   - admonition

@@ -201,6 +201,8 @@ class FastStabilization:
         """
         if self.device.type == "cpu":
             batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
+            if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream
+                return th.from_numpy(batch_inds)
             env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
             return th.from_numpy(batch_inds * self.n_envs + env_inds)
         return th.randint(0, self.upper_bound * self.n_envs, (self.batch_size,), device=self.device)
