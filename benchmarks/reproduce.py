@@ -140,6 +140,7 @@ def report(out: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     rows = load(out)
     if not rows:
@@ -187,14 +188,42 @@ def report(out: Path) -> None:
             scores = [v["mean_return"] for k, v in final.items() if k[0] == s and k[1] == e]
             cells.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f}" if scores else "-")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    budget_rows = [r for r in rows if r["budget_of"]]
+    if budget_rows:
+        # Figure 3 as a table: every system stopped at the same gradient budget
+        last: dict[tuple[str, str, int], dict] = {}
+        for r in budget_rows:
+            key = (r["system"], r["env"], r["seed"])
+            if key not in last or r["env_steps"] >= last[key]["env_steps"]:
+                last[key] = r
+        budget_envs = sorted({k[1] for k in last})
+        budget_systems = sorted({k[0] for k in last}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
+        budget_of = sorted({r["budget_of"] for r in budget_rows})
+        lines += ["", f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
+                  "and the env steps each system reached within the budget", ""]  # fmt: skip
+        lines += ["| system | " + " | ".join(f"{e} score | {e} env steps" for e in budget_envs) + " | gradient steps |"]
+        lines += ["|---|" + "---|---|" * len(budget_envs) + "---|"]
+        for s in budget_systems:
+            cells = []
+            for e in budget_envs:
+                runs = [v for k, v in last.items() if k[0] == s and k[1] == e]
+                if runs:
+                    scores = [v["mean_return"] for v in runs]
+                    cells += [f"{np.mean(scores):.1f} +- {np.std(scores):.1f} ({len(runs)})",
+                              f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]  # fmt: skip
+                else:
+                    cells += ["-", "-"]
+            grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
+            lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
 
     def curves(x_key: str, selected: list[str], title: str, filename: str, budget: bool = False) -> None:
-        fig, axes = plt.subplots(1, len(envs), figsize=(4.5 * len(envs), 3.5), squeeze=False)
-        source = [r for r in rows if bool(r["budget_of"]) == budget]
-        for ax, e in zip(axes[0], envs):
+        source = [r for r in rows if bool(r["budget_of"]) == budget and r["system"] in selected]
+        panels = sorted({r["env"] for r in source})
+        fig, axes = plt.subplots(1, len(panels), figsize=(max(6.5, 4.5 * len(panels)), 3.8), squeeze=False)
+        for ax, e in zip(axes[0], panels):
             for s in selected:
                 runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in
                         sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})]  # fmt: skip
@@ -211,8 +240,10 @@ def report(out: Path) -> None:
             ax.set_title(e)
             ax.set_xlabel(x_key.replace("_", " "))
             ax.set_ylabel("mean return")
-            if x_key == "gradient_steps":
+            if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
                 ax.set_xscale("log")
+            else:
+                ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
         for ax in axes[0]:
             if ax.lines:
                 ax.legend(fontsize=8)
