@@ -1,0 +1,53 @@
+"""The reproduction harness (benchmarks/reproduce.py) end to end at a tiny scale."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+from pathlib import Path
+
+from sb3_speq.presets import dry_count
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMON = ["--envs", "Pendulum-v1", "--seeds", "0", "--steps", "200", "--scale", "0.02", "--eval-episodes", "1"]
+
+
+def harness(*args: str) -> subprocess.CompletedProcess:
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *args]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=900, check=False)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return result
+
+
+def rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_run_resume_budget_and_report(tmp_path: Path) -> None:
+    out = ["--out", str(tmp_path), "--workers", "1", "--threads", "1"]
+    harness("run", "--systems", "sac", "speq", *COMMON, *out)
+    speq = rows(tmp_path / "runs" / "speq__Pendulum-v1__0.csv")
+    # one row per evaluation (every 1,000 x 0.02 = 20 env steps), gradient steps as counted
+    assert [int(r["env_steps"]) for r in speq][-1] == 200
+    assert int(speq[-1]["gradient_steps"]) == dry_count("speq", 200, learning_starts=100, scale=0.02).total
+    assert {"system", "env", "seed", "env_steps", "gradient_steps", "wall_seconds", "mean_return"} <= set(speq[0])
+
+    # finished runs are skipped
+    again = harness("run", "--systems", "sac", "speq", *COMMON, *out)
+    assert again.stdout.count("(done)") == 2 and "return" not in again.stdout
+
+    # Figure 3: SAC stopped at SPEQ's gradient budget, which it reaches only with more env steps
+    harness("run", "--systems", "sac", "--budget-of", "speq", *COMMON, *out)
+    budget = rows(tmp_path / "runs" / "sac__Pendulum-v1__0__budget-speq.csv")
+    speq_budget = int(speq[-1]["gradient_steps"])
+    assert speq_budget <= int(budget[-1]["gradient_steps"]) <= speq_budget + 3
+    assert int(budget[-1]["env_steps"]) > 200
+
+    report = harness("report", "--out", str(tmp_path))
+    table = (tmp_path / "table1.md").read_text()
+    assert f"| speq | {speq_budget:,} |" in table
+    assert "At the gradient budget of speq (Figure 3)" in table
+    for figure in ("figure1_score_vs_gradient_steps.png", "score_vs_env_steps.png", "figure3_equal_budget.png"):
+        assert (tmp_path / "figures" / figure).stat().st_size > 10_000, report.stdout
