@@ -286,3 +286,22 @@ def test_compiled_phase_matches_the_eager_phase() -> None:
 def test_stabilization_compile_is_checked() -> None:
     with pytest.raises(ValueError, match="stabilization_compile must be True, False or 'auto', got 'yes'"):
         SPEQ("MlpPolicy", "Pendulum-v1", stabilization_compile="yes")
+
+
+def test_failed_compilation_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch) -> None:
+    from sb3_speq.speq import fused as fused_module
+
+    def broken(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("no C++ compiler")
+
+    monkeypatch.setattr(fused_module, "_COMPILE_FAILED", [])
+    monkeypatch.setattr(fused_module, "_COMPILED", {"step": broken})
+    model = trained()
+    model.stabilization_compile = True
+    with pytest.warns(UserWarning, match="torch.compile of the phase update failed .*no C\\+\\+ compiler"):
+        stats = model.stabilize(30)
+    assert stats["compiled"] == 0.0 and stats["updates"] == 30 and np.isfinite(stats["critic_loss_end"])
+    assert model.critic_updates_stabilization == 30
+    # later phases of the process do not try again
+    stats = model.stabilize(5)
+    assert stats["compiled"] == 0.0
