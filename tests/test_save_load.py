@@ -60,3 +60,23 @@ def test_resume_after_a_boundary_at_the_end_of_the_first_run(tmp_path) -> None:
     loaded.replay_buffer = model.replay_buffer
     # the phase at 200 already ran: the next one is at 300, not again at 200
     assert phase_timesteps(loaded, 150, reset_num_timesteps=False) == [300]
+
+
+def test_checkpoint_saved_mid_training_loads_and_training_goes_on(tmp_path) -> None:
+    """A save() from a callback in the middle of learn() (online critics on the fused update)."""
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    checkpoint = CheckpointCallback(save_freq=120, save_path=str(tmp_path), name_prefix="speq")
+    model.learn(260, callback=checkpoint)
+    saved = tmp_path / "speq_240_steps.zip"
+    assert saved.exists()
+    loaded = SPEQ.load(saved, env=model.get_env())
+    assert loaded.num_timesteps == 240
+    before = [p.detach().clone() for p in loaded.critic.parameters()]
+    updates = loaded.critic_updates_online
+    loaded.learn(60, reset_num_timesteps=False)
+    assert all(not th.equal(a, b) for a, b in zip(before, loaded.critic.parameters()))
+    assert loaded.critic_updates_online == updates + 60
+    # the model that saved mid-run went on training to the end
+    assert model.num_timesteps == 260 and model.critic_updates_online == 260 - 50
