@@ -26,23 +26,6 @@ def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th
     return th.randperm(n_critics, device=device)[:n_target]
 
 
-def min_target_q(next_q: th.Tensor, n_target: int | None, subset: th.Tensor | None = None) -> th.Tensor:
-    """
-    Clipped double-Q target: the minimum over the target critics, or over a random subset of
-    ``n_target`` of them (RedQ's in-target minimisation) when given.
-
-    :param next_q: ``(n_critics, batch, 1)`` target Q-values
-    :param n_target: size of the random subset, ``None`` for all critics
-    :param subset: the subset itself, already drawn (then ``n_target`` is ignored)
-    :return: ``(batch, 1)``
-    """
-    if subset is None:
-        subset = target_subset(next_q.shape[0], n_target, next_q.device)
-    if subset is not None:
-        next_q = next_q.index_select(0, subset)
-    return next_q.min(dim=0).values
-
-
 def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     """Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss)."""
     return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()

@@ -20,7 +20,7 @@ from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
-from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, min_target_q
+from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, target_subset, td_target
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
 from sb3_speq.speq.stabilization import FastStabilization, fast_path_unsupported, reference_update
@@ -370,6 +370,12 @@ class SPEQ(SAC):
         ent_coef = self.current_ent_coef()
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
+
+        def target(next_q: th.Tensor) -> th.Tensor:
+            subset = target_subset(next_q.shape[0], self.n_target_critics, next_q.device)
+            discount = (1 - replay_data.dones) * discounts
+            return td_target(replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), ent_coef, subset)
+
         fused = self._fused_online
         if fused is not None:
             with th.no_grad():
@@ -377,16 +383,11 @@ class SPEQ(SAC):
                 next_features = self.critic_target.extract_features(
                     replay_data.next_observations, self.critic_target.features_extractor
                 )
-
-            def td_target(next_q: th.Tensor) -> th.Tensor:
-                next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
-                return replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
-
             try:
                 loss_tensor = fused.update_eager(
                     th.cat([features, replay_data.actions], dim=1),
                     th.cat([next_features, next_actions], dim=1),
-                    td_target,
+                    target,
                     check_finite,
                     polyak=polyak,
                 )
@@ -394,9 +395,7 @@ class SPEQ(SAC):
                 return error.value
             return loss_tensor.item()
         with th.no_grad():
-            next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
-            next_q = min_target_q(next_q, self.n_target_critics) - ent_coef * next_log_prob.reshape(-1, 1)
-            target_q = replay_data.rewards + (1 - replay_data.dones) * discounts * next_q
+            target_q = target(th.stack(self.critic_target(replay_data.next_observations, next_actions)))
         loss = critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
         value = loss.item()
         if check_finite and not np.isfinite(value):
