@@ -174,6 +174,13 @@ def critic_step(
     return loss, weight_grads + bias_grads + ln_weight_grads + ln_bias_grads
 
 
+def _raise_if_not_finite(loss: th.Tensor) -> None:
+    """Raise :class:`NonFiniteLoss` when the loss is NaN or infinite (reads it on the host)."""
+    value = loss.item()
+    if not math.isfinite(value):
+        raise NonFiniteLoss(value)
+
+
 def compiled_critic_step() -> Callable[..., Any] | None:
     """:func:`critic_step` compiled with ``torch.compile`` (once per process), ``None`` if that failed."""
     if _COMPILE_FAILED:
@@ -460,7 +467,9 @@ class FusedCriticUpdate:
                 self.compiled = None
             else:
                 with th.no_grad():
-                    self._finish(loss, grads, check_finite)
+                    if check_finite:
+                        _raise_if_not_finite(loss)
+                    self._step(grads, polyak=True)
                 return loss
         _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(widths, dim=1)
         with th.no_grad():
@@ -472,14 +481,11 @@ class FusedCriticUpdate:
 
         return self.update_eager(rows[:, : widths[0] + widths[1]], target_input, target, check_finite)
 
-    def _finish(self, loss: th.Tensor, grads: list[th.Tensor], check_finite: bool) -> None:
-        """The loss check, the optimizer step and the Polyak step after the gradients are known."""
-        if check_finite:
-            value = loss.item()
-            if not math.isfinite(value):
-                raise NonFiniteLoss(value)
+    def _step(self, grads: list[th.Tensor], polyak: bool) -> None:
+        """The optimizer step on ``grads`` and, if ``polyak``, the Polyak step of the targets."""
         self._optimizer_step(grads)
-        th._foreach_lerp_(self.target_params, self.params, self.tau)
+        if polyak:
+            th._foreach_lerp_(self.target_params, self.params, self.tau)
 
     def update_eager(
         self,
@@ -530,9 +536,7 @@ class FusedCriticUpdate:
             flat_error = error.view(-1)
             loss = th.dot(flat_error, flat_error).mul_(0.5 / batch)
             if check_finite:
-                value = loss.item()
-                if not math.isfinite(value):
-                    raise NonFiniteLoss(value)
+                _raise_if_not_finite(loss)
 
             # backward, online critics only
             grad = error.mul_(1.0 / batch)
@@ -559,7 +563,5 @@ class FusedCriticUpdate:
                 if idx > 0:
                     grad = th.bmm(grad, self.online_weights_t[idx])
 
-            self._optimizer_step(self.grads)
-            if polyak:
-                th._foreach_lerp_(self.target_params, self.params, self.tau)
+            self._step(self.grads, polyak)
         return loss
