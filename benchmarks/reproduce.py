@@ -44,6 +44,22 @@ FIELDS = [
     "wall_seconds",
     "mean_return",
     "std_return",
+    "phases",
+]
+#: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
+PHASE_FIELDS = [
+    "phase",
+    "env_steps",
+    "seconds",
+    "critic_loss_start",
+    "critic_loss_end",
+    "q_bias_before",
+    "q_bias_after",
+    "normalized_q_bias_before",
+    "normalized_q_bias_after",
+    "mc_return",
+    "return_before",
+    "return_after",
 ]
 
 
@@ -54,7 +70,9 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.evaluation import evaluate_policy
 
+    from sb3_speq import SPEQ
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
+    from sb3_speq.speq.schedule import StabilizationCallback
 
     th.set_num_threads(args["threads"])
     name = f"{system}__{env_id}__{seed}" + (f"__budget-{args['budget_of']}" if args["budget_of"] else "")
@@ -64,7 +82,7 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     scale = args["scale"]
     model = make_model(system, env_id, scale=scale, seed=seed, device=args["device"])
     eval_env = gym.make(env_id)
-    eval_every = max(int(1_000 * scale), 1)
+    eval_every = args.get("eval_every") or max(int(1_000 * scale), 1)
     budget = None
     if args["budget_of"]:
         budget = dry_count(args["budget_of"], args["steps"], learning_starts=model.learning_starts, scale=scale).total
@@ -78,9 +96,23 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
                 "system": system, "env": env_id, "seed": seed, "scale": scale, "budget_of": args["budget_of"] or "",
                 "env_steps": model.num_timesteps, "gradient_steps": model_gradient_count(model).total,
                 "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(mean), 2),
-                "std_return": round(float(std), 2),
+                "std_return": round(float(std), 2), "phases": getattr(model, "n_stabilization_phases", 0),
             }
         )  # fmt: skip
+
+    phase_rows: list[dict] = []
+
+    class EvaluateAfterPhase(StabilizationCallback):
+        """Evaluates the model as each phase left it, and keeps the phase's diagnostics."""
+
+        def on_phase_end(self, stats: dict[str, float]) -> None:
+            before = rows[-1]["mean_return"] if rows and rows[-1]["env_steps"] == model.num_timesteps else float("nan")
+            evaluate()
+            phase_rows.append(
+                {"phase": model.n_stabilization_phases, "env_steps": model.num_timesteps,
+                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2:-2]},
+                 "return_before": before, "return_after": rows[-1]["mean_return"]}
+            )  # fmt: skip
 
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
@@ -89,7 +121,10 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
             return budget is None or model_gradient_count(model).total < budget
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
-    model.learn(max_steps, callback=Evaluate())
+    callbacks: list[BaseCallback] = [Evaluate()]
+    if isinstance(model, SPEQ):
+        callbacks.append(EvaluateAfterPhase())
+    model.learn(max_steps, callback=callbacks)
     # a phase can run after the last step's evaluation (it runs at the end of the rollout): the final
     # row must describe the final model and every update it made
     if not rows or (rows[-1]["env_steps"], rows[-1]["gradient_steps"]) != (
@@ -103,6 +138,13 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
         writer = csv.DictWriter(f, FIELDS)
         writer.writeheader()
         writer.writerows(rows)
+    if phase_rows:
+        phase_path = Path(args["out"]) / "phases" / f"{name}.csv"
+        phase_path.parent.mkdir(parents=True, exist_ok=True)
+        with phase_path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, PHASE_FIELDS)
+            writer.writeheader()
+            writer.writerows(phase_rows)
     os.replace(tmp, path)  # a run is done only once its CSV is complete
     return f"done {name}: return {rows[-1]['mean_return']} after {rows[-1]['env_steps']} steps in {rows[-1]['wall_seconds']} s"
 
@@ -279,6 +321,7 @@ def main() -> None:
     run.add_argument("--scale", type=float, default=1.0, help="shrinks random steps, F, N and the eval interval")
     run.add_argument("--budget-of", default=None, help="stop every run at this system's gradient budget (Figure 3)")
     run.add_argument("--eval-episodes", type=int, default=10)
+    run.add_argument("--eval-every", type=int, default=None, help="env steps between evaluations (default 1,000 x scale)")
     run.add_argument("--workers", type=int, default=1)
     run.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     run.add_argument("--device", default="cpu")

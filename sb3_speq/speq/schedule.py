@@ -21,8 +21,8 @@ class StabilizationCallback(BaseCallback):
     is a function of ``num_timesteps`` alone, so it continues across ``save``/``load`` and
     ``learn(..., reset_num_timesteps=False)`` and is correct for ``n_envs > 1``.
 
-    ``SPEQ.learn`` adds this callback itself; construct one only to run phases for another schedule
-    from a model whose ``stabilization_freq`` is 0.
+    ``SPEQ.learn`` adds this callback itself unless ``callback`` already holds one, so pass an
+    instance (a subclass overriding :meth:`on_phase_end`, say) to act after each phase.
 
     :param progress_bar: show a progress bar for the updates of each phase
     :param verbose: verbosity level (the model's verbosity also prints one line per phase)
@@ -54,4 +54,13 @@ class StabilizationCallback(BaseCallback):
     def _on_rollout_end(self) -> None:
         while self._pending > 0:
             self._pending -= 1
-            self.model.stabilize(self.model.stabilization_steps, progress_bar=self.progress_bar)
+            stats = self.model.stabilize(self.model.stabilization_steps, progress_bar=self.progress_bar)
+            self.on_phase_end(stats)
+
+    def on_phase_end(self, stats: dict[str, float]) -> None:
+        """
+        Called right after each phase, before the online update of that env step; override it to
+        evaluate, log or checkpoint the model as the phase left it.
+
+        :param stats: what :meth:`SPEQ.stabilize` returned
+        """

@@ -19,6 +19,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
 from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, target_subset, td_target
 from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
@@ -441,13 +442,17 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: the phase's statistics: ``updates``, ``seconds``, ``critic_loss_start``,
-            ``critic_loss_end``, ``compiled`` (1.0 when the update ran compiled, see
-            ``stabilization_compile``)
+        :return: the phase's statistics: ``updates``, ``seconds``, ``critic_loss_start`` and
+            ``critic_loss_end`` (mean loss over the first and the last 500 updates), ``compiled``
+            (1.0 when the update ran compiled, see ``stabilization_compile``), ``q_bias_before`` and
+            ``q_bias_after`` (the critics' mean estimate minus the discounted Monte-Carlo return on
+            the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`), the same
+            divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``
         """
         _check_int("n_updates", n_updates, 0)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
             raise RuntimeError("stabilize() needs a non-empty replay buffer: collect transitions first")
+        bias_before = q_bias(self)
         start = time.perf_counter()
         phase = self.n_stabilization_phases + 1
         self.policy.set_training_mode(True)
@@ -508,9 +513,10 @@ class SPEQ(SAC):
                         f"{phase} at update {done + index + 1} of {n_updates}; training stopped"
                         + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
                     )
+                # windowed means: one batch's loss is too noisy to show the phase's curve
                 if done == 0:
-                    first_loss = float(values[0])
-                last_loss = float(values[-1])
+                    first_loss = float(values.mean())
+                last_loss = float(values.mean())
                 done += block
                 if counts_critic:
                     self.critic_updates_stabilization += block
@@ -527,12 +533,18 @@ class SPEQ(SAC):
 
         seconds = time.perf_counter() - start
         self.n_stabilization_phases = phase
+        bias_after = q_bias(self)
         stats = {
             "updates": float(n_updates),
             "seconds": seconds,
             "critic_loss_start": first_loss,
             "critic_loss_end": last_loss,
             "compiled": float(compiled),
+            "q_bias_before": bias_before["bias"],
+            "q_bias_after": bias_after["bias"],
+            "normalized_q_bias_before": bias_before["normalized_bias"],
+            "normalized_q_bias_after": bias_after["normalized_bias"],
+            "mc_return": bias_after["mc_return"],
         }
         self.logger.record("speq/phase_updates", n_updates)
         self.logger.record("speq/phase_seconds", seconds)
@@ -540,12 +552,14 @@ class SPEQ(SAC):
         self.logger.record("speq/phase_critic_loss_start", first_loss)
         self.logger.record("speq/phase_critic_loss_end", last_loss)
         self.logger.record("speq/phase_compiled", int(compiled))
+        for key in ("q_bias_before", "q_bias_after", "normalized_q_bias_before", "normalized_q_bias_after", "mc_return"):
+            self.logger.record(f"speq/phase_{key}", stats[key])
         self._record_counters()
         if self.verbose >= 1:
             print(
                 f"SPEQ stabilization phase {phase}: {n_updates} critic updates in {seconds:.1f} s "
-                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g}"
-                + (", compiled)" if compiled else ")"),
+                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g}, "
+                f"Q-bias {bias_before['bias']:.4g} -> {bias_after['bias']:.4g}" + (", compiled)" if compiled else ")"),
                 file=sys.stdout,
             )
         return stats
@@ -560,7 +574,8 @@ class SPEQ(SAC):
             callbacks.append(callback)
         elif callback is not None:
             callbacks.append(ConvertCallback(callback))
-        callbacks.append(StabilizationCallback(progress_bar=progress_bar))
+        if not any(isinstance(c, StabilizationCallback) for c in callbacks):
+            callbacks.append(StabilizationCallback(progress_bar=progress_bar))
         return super()._init_callback(callbacks, progress_bar)
 
     def learn(

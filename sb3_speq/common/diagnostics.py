@@ -1,0 +1,115 @@
+"""
+Diagnostics of the critics: how far their estimate is from the returns the agent really got.
+
+Dropout critics exist to control overestimation (DroQ; the paper, Section 3), so the first thing to
+check when a phase does not help is the Q-bias: the critics' estimate ``Q(s, a)`` of the transitions
+of the last episodes in the replay buffer against the discounted Monte-Carlo return that followed
+them.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.utils import obs_as_tensor
+
+if TYPE_CHECKING:
+    from stable_baselines3 import SAC
+
+#: a truncated episode's last states are dropped until the missing tail weighs at most this (gamma^k)
+TAIL_WEIGHT = 0.05
+
+
+def _chronological(buffer_size: int, pos: int, full: bool) -> np.ndarray:
+    return np.concatenate([np.arange(pos, buffer_size), np.arange(pos)]) if full else np.arange(pos)
+
+
+def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
+    """
+    The critics' estimate on the last ``n_episodes`` complete episodes of the replay buffer against
+    their discounted Monte-Carlo returns.
+
+    Critics are evaluated with dropout off (eval mode), and their modes are restored afterwards.
+    Episodes cut by a time limit have no return for the steps beyond the limit, so their last states
+    are left out until the missing tail weighs at most ``TAIL_WEIGHT`` (``gamma^k <= 0.05``, the
+    last 299 states for ``gamma = 0.99``).
+
+    :param model: a SAC or SPEQ model with a replay buffer
+    :param n_episodes: episodes (per env, newest first) to use
+    :param chunk: states per forward pass
+    :return: ``q_mean`` (mean over critics, then over states), ``q_min`` (minimum over critics),
+        ``mc_return``, ``bias`` (``q_mean - mc_return``), ``normalized_bias`` (``bias / |mc_return|``,
+        as in RedQ's analysis) and ``n_states``; all NaN (``n_states`` 0) when no complete episode
+        is in the buffer or the buffer holds rewards the critics did not learn from (``VecNormalize``)
+    """
+    nan = {"q_mean": math.nan, "q_min": math.nan, "mc_return": math.nan, "bias": math.nan, "normalized_bias": math.nan}
+    buffer = model.replay_buffer
+    if buffer is None or buffer.size() == 0 or model._vec_normalize_env is not None:
+        return {**nan, "n_states": 0.0}
+    gamma = float(model.gamma)
+    margin = math.ceil(math.log(TAIL_WEIGHT) / math.log(gamma)) if 0.0 < gamma < 1.0 else 0
+    order = _chronological(buffer.buffer_size, buffer.pos, buffer.full)
+    rows: list[np.ndarray] = []
+    envs: list[np.ndarray] = []
+    returns: list[np.ndarray] = []
+    for env in range(buffer.n_envs):
+        ends = np.flatnonzero(buffer.dones[order, env] > 0)
+        # the first episode of a wrapped buffer may have lost its start: it begins after an end
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        if buffer.full:
+            starts, ends = starts[1:], ends[1:]
+        for start, end in list(zip(starts, ends))[-n_episodes:]:
+            idx = order[start : end + 1]
+            rewards = buffer.rewards[idx, env].astype(np.float64)
+            discounted = np.empty_like(rewards)
+            running = 0.0
+            for t in range(len(rewards) - 1, -1, -1):
+                running = rewards[t] + gamma * running
+                discounted[t] = running
+            keep = len(idx) - (margin if buffer.timeouts[idx[-1], env] > 0 else 0)
+            if keep > 0:
+                rows.append(idx[:keep])
+                envs.append(np.full(keep, env))
+                returns.append(discounted[:keep])
+    if not rows:
+        return {**nan, "n_states": 0.0}
+    row_idx, env_idx, mc = np.concatenate(rows), np.concatenate(envs), np.concatenate(returns)
+    observations = buffer.observations
+    if isinstance(observations, dict):
+        obs_np: np.ndarray | dict[str, np.ndarray] = {k: v[row_idx, env_idx] for k, v in observations.items()}
+    else:
+        obs_np = observations[row_idx, env_idx]
+    actions = buffer.actions[row_idx, env_idx]
+    critic = model.critic
+    was_training = critic.training
+    critic.set_training_mode(False)
+    q_mean, q_min = [], []
+    try:
+        with th.no_grad():
+            for begin in range(0, len(row_idx), chunk):
+                stop = begin + chunk
+                obs = obs_np[begin:stop] if not isinstance(obs_np, dict) else {k: v[begin:stop] for k, v in obs_np.items()}
+                q = th.stack(
+                    critic(
+                        obs_as_tensor(obs, model.device),  # type: ignore[arg-type]
+                        th.as_tensor(actions[begin:stop], device=model.device, dtype=th.float32),
+                    )
+                )
+                q_mean.append(q.mean(dim=0).flatten().cpu().numpy())
+                q_min.append(q.min(dim=0).values.flatten().cpu().numpy())
+    finally:
+        critic.set_training_mode(was_training)
+    q_mean_all, q_min_all = np.concatenate(q_mean), np.concatenate(q_min)
+    mc_mean = float(mc.mean())
+    bias = float(q_mean_all.mean() - mc_mean)
+    return {
+        "q_mean": float(q_mean_all.mean()),
+        "q_min": float(q_min_all.mean()),
+        "mc_return": mc_mean,
+        "bias": bias,
+        "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan,
+        "n_states": float(len(row_idx)),
+    }
