@@ -295,6 +295,7 @@ def report(out: Path) -> None:
         plt.close(fig)
         print(f"wrote {figures / filename}")
 
+    overview(rows, out, plt)
     main_systems = [s for s in ORDER if s in systems]
     curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
     curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
@@ -308,6 +309,82 @@ def report(out: Path) -> None:
                  if s in systems]  # fmt: skip
     if any(s.startswith("speq_") for s in ablations):
         curves("env_steps", ablations, "Ablations", "ablations.png")
+
+
+def _label(system: str, budget_of: str) -> str:
+    return f"{system} (stopped at {budget_of}'s gradient budget)" if budget_of else system
+
+
+def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyped-def]
+    """
+    One figure per environment: score against env steps and against gradient steps for every
+    system, budget-limited runs included, mean over seeds with a +-1 std band; and, where SPEQ runs
+    wrote per-phase CSVs, the Q-bias and the return right before and after each phase.
+    """
+    figures = out / "figures"
+    for env in sorted({r["env"] for r in rows}):
+        groups: dict[tuple[str, str], dict[int, list[dict]]] = {}
+        for r in rows:
+            if r["env"] == env:
+                groups.setdefault((r["system"], r["budget_of"]), {}).setdefault(r["seed"], []).append(r)
+        order = sorted(groups, key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[1]))
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+        seeds_text = []
+        for i, key in enumerate(order):
+            runs = [sorted(run, key=lambda r: (r["env_steps"], r["gradient_steps"])) for run in groups[key].values()]
+            n = min(len(run) for run in runs)
+            y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
+            for ax, x_key in zip(axes, ("env_steps", "gradient_steps")):
+                x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
+                ax.plot(x, y.mean(0), color=f"C{i}", label=_label(*key))
+                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=f"C{i}", alpha=0.2)
+            seeds_text.append(f"{_label(*key)}: seeds {', '.join(map(str, sorted(groups[key])))}")
+        axes[0].set_xlabel("env steps")
+        axes[1].set_xlabel("gradient steps (each update of each network counted once)")
+        axes[1].set_xscale("log")
+        for ax in axes:
+            ax.set_ylabel("return (mean of 10 deterministic episodes)")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8, loc="upper left")
+        scale = sorted({r["scale"] for r in rows if r["env"] == env})
+        fig.suptitle(f"{env}, scale {', '.join(map(str, scale))}: mean over seeds, band +-1 std")
+        fig.text(0.01, 0.01, "; ".join(seeds_text), fontsize=7)
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
+        fig.savefig(figures / f"overview_{env}.png", dpi=110)
+        plt.close(fig)
+        print(f"wrote {figures / f'overview_{env}.png'}")
+
+    phase_files = sorted((out / "phases").glob("*.csv")) if (out / "phases").exists() else []
+    by_env: dict[str, list[list[dict]]] = {}
+    for path in phase_files:
+        with path.open() as f:
+            phase_rows = [{k: float(v) if k != "phase" else int(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        if phase_rows:
+            by_env.setdefault(path.stem.split("__")[1], []).append(phase_rows)
+    for env, runs in by_env.items():
+        n = min(len(run) for run in runs)
+        steps = np.array([r["env_steps"] for r in runs[0][:n]])
+        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+        for key, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
+            bias = np.array([[r[f"q_bias_{key}"] for r in run[:n]] for run in runs])
+            ret = np.array([[r[f"return_{key}"] for r in run[:n]] for run in runs])
+            axes[0].errorbar(steps, bias.mean(0), yerr=bias.std(0), marker="o", capsize=3, color=color, label=label)
+            axes[1].errorbar(steps, ret.mean(0), yerr=ret.std(0), marker="o", capsize=3, color=color, label=label)
+        mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
+        axes[0].axhline(0.0, color="grey", lw=0.8)
+        axes[0].set_ylabel("Q-bias: mean Q(s, a) - discounted MC return")
+        axes[0].set_title(f"critics on the buffer's last 10 episodes (MC return {np.nanmean(mc[:, -1]):.0f} at the end)",
+                          fontsize=9)  # fmt: skip
+        axes[1].set_ylabel("return (mean of 10 deterministic episodes)")
+        for ax in axes:
+            ax.set_xlabel("env steps (phase at this step)")
+            ax.legend(fontsize=8)
+            ax.grid(alpha=0.3)
+        fig.suptitle(f"SPEQ phases on {env}: mean over {len(runs)} seed(s), bars +-1 std")
+        fig.tight_layout()
+        fig.savefig(figures / f"phases_{env}.png", dpi=110)
+        plt.close(fig)
+        print(f"wrote {figures / f'phases_{env}.png'}")
 
 
 def main() -> None:

@@ -2,6 +2,7 @@
 
 from sb3_speq.speq import (
     SPEQ,
+    CnnPolicy,
     DropoutEnsembleCritic,
     MlpPolicy,
     MultiInputPolicy,
@@ -14,6 +15,7 @@ __version__ = "0.1.0"
 
 __all__ = [
     "SPEQ",
+    "CnnPolicy",
     "DropoutEnsembleCritic",
     "MlpPolicy",
     "MultiInputPolicy",

@@ -12,12 +12,16 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from stable_baselines3 import SAC
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_speq.speq.speq import SPEQ
 
-#: per-environment settings of the paper's reference code: MBPO target entropies and DroQ's dropout table
+#: per-environment settings: the MBPO target entropies of the authors' code, and the dropout rates of
+#: DroQ's codebase (the paper names no rate; the authors' later code uses Hopper 1e-3, the rest equal)
 ENV_SETTINGS: dict[str, dict[str, float]] = {
     "Hopper-v5": {"target_entropy": -1.0, "dropout_rate": 1e-4},
     "Walker2d-v5": {"target_entropy": -3.0, "dropout_rate": 5e-3},
@@ -42,6 +46,10 @@ class Preset:
     :param kwargs: constructor arguments
     :param policy_kwargs: policy arguments (``dropout_rate``, ``n_critics`` ...)
     :param env_dropout: take the per-environment dropout rate of ``ENV_SETTINGS``
+    :param env_target_entropy: take the per-environment (MBPO) target entropy of ``ENV_SETTINGS``;
+        ``False`` keeps SB3's ``-dim(A)``
+    :param exploration_noise: explore with the deterministic mean plus ``N(0, noise)`` in the
+        normalised action space, clipped (``exploration="mean"``), instead of SAC's sampling
     """
 
     name: str
@@ -50,6 +58,8 @@ class Preset:
     kwargs: dict[str, Any] = field(default_factory=dict)
     policy_kwargs: dict[str, Any] = field(default_factory=dict)
     env_dropout: bool = False
+    env_target_entropy: bool = True
+    exploration_noise: float | None = None
 
 
 def _droq(utd: int, name: str | None = None) -> Preset:
@@ -70,11 +80,13 @@ PRESETS: dict[str, Preset] = {
         *(_droq(utd) for utd in (2, 3, 9, 20)),  # the Figure 4 sweep; droq_utd20 is droq
         Preset("redq", "RedQ: 10 plain critics, target from a random 2, UTD 20, actor once per env step", "speq",
                {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2}, _REDQ),
+        # the SMR reference code: target entropy -|A|, mean action + N(0, 0.1 max_action) exploration
         Preset("smr_sac", "SMR-SAC: each sampled batch reused M = 10 times", "speq",
-               {**_NO_PHASES, "sample_reuse": 10, "actor_q_reduction": "min"}, _PLAIN),
+               {**_NO_PHASES, "sample_reuse": 10, "actor_q_reduction": "min"}, _PLAIN,
+               env_target_entropy=False, exploration_noise=0.1),
         Preset("smr_redq", "SMR-RedQ: RedQ with each batch reused M = 5 times", "speq",
                {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
-               _REDQ),
+               _REDQ, env_target_entropy=False, exploration_noise=0.1),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
         Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq",
@@ -112,7 +124,7 @@ def make_model(
     spec = PRESETS[preset]
     env_settings = ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {})
     kwargs: dict[str, Any] = {"learning_starts": max(int(5_000 * scale), 1)}
-    if "target_entropy" in env_settings:
+    if "target_entropy" in env_settings and spec.env_target_entropy:
         kwargs["target_entropy"] = env_settings["target_entropy"]
     policy_kwargs = dict(spec.policy_kwargs)
     if spec.env_dropout and "dropout_rate" in env_settings:
@@ -121,12 +133,18 @@ def make_model(
         kwargs["stabilization_freq"] = max(int(10_000 * scale), 1)
         kwargs["stabilization_steps"] = max(int(75_000 * scale), 1)
     kwargs.update(spec.kwargs)
+    if spec.exploration_noise is not None:
+        kwargs["exploration"] = "mean"
     if policy_kwargs:
         kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
     kwargs.update(overrides)
     if spec.algo == "sac":
         return SAC("MlpPolicy", env, **kwargs)
-    return SPEQ("MlpPolicy", env, **kwargs)
+    model = SPEQ("MlpPolicy", env, **kwargs)
+    if spec.exploration_noise is not None and model.action_noise is None:
+        dim = get_action_dim(model.action_space)
+        model.action_noise = NormalActionNoise(np.zeros(dim), spec.exploration_noise * np.ones(dim))
+    return model
 
 
 @dataclass(frozen=True)

@@ -278,7 +278,7 @@ def test_compiled_phase_matches_the_eager_phase() -> None:
     # with dropout (masks from the same sampler, as dense inputs): trains, stays finite
     model = trained(dropout_rate=0.1)
     model.stabilization_compile = True
-    stats = model.stabilize(50)
+    stats = model.stabilize(1_000)  # two windows of 500 updates
     assert stats["compiled"] == 1.0 and np.isfinite(stats["critic_loss_end"])
     assert stats["critic_loss_end"] < stats["critic_loss_start"]
 

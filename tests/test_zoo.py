@@ -105,3 +105,20 @@ def test_two_workers_fill_one_study(tmp_path: Path) -> None:
     assert len(complete) == 4  # 2 trials from each worker, in one study
     for trial in complete:
         assert {"stabilization_freq", "stabilization_steps", "dropout_rate"} <= set(trial.params)
+
+
+def test_optimize_keeps_a_pinned_f_and_scales_n_to_the_budget(tmp_path: Path) -> None:
+    storage = tmp_path / "pinned.log"
+    args = ["train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "600", "-optimize", "--n-trials", "2"]
+    args += ["--n-evaluations", "1", "--eval-episodes", "1", "--study-name", "pinned", "--storage", str(storage)]
+    args += ["-params", "learning_starts:100", "stabilization_freq:300", "policy_kwargs:dict(net_arch=[32])", "-f", "logs"]
+    zoo(*args, cwd=tmp_path)
+    study = optuna.load_study(
+        study_name="pinned",
+        storage=optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(str(storage))),
+    )
+    trials = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(trials) == 2
+    for trial in trials:
+        assert "stabilization_freq" not in trial.params  # pinned at 300: phases at 300 and 600
+        assert trial.params["stabilization_steps"] <= 900

@@ -38,3 +38,35 @@ def test_register_is_idempotent() -> None:
     register()
     assert ALGOS["speq"].__name__ == "SPEQ"
     assert zoo_opt.HYPERPARAMS_SAMPLER["speq"] is sample_speq_params
+
+
+def _sample(experiment: dict, n_trials: int = 20) -> list[dict]:
+    from sb3_speq.zoo.hyperparams_opt import EXPERIMENT
+
+    study = optuna.create_study()
+    token = EXPERIMENT.set(experiment)
+    try:
+        return [sample_speq_params(study.ask(), n_actions=1, n_envs=1, additional_args={}) for _ in range(n_trials)]
+    finally:
+        EXPERIMENT.reset(token)
+
+
+def test_phase_ranges_scale_with_the_budget() -> None:
+    for params in _sample({"n_timesteps": 600, "learning_starts": 100}):
+        assert 1 <= params["stabilization_freq"] <= 300  # at least two phases fit in the budget
+        assert params["stabilization_steps"] <= 900
+    for params in _sample({"n_timesteps": 300_000}, n_trials=5):  # the unscaled ranges
+        assert 1_000 <= params["stabilization_freq"] <= 50_000
+
+
+def test_keys_given_with_params_are_pinned() -> None:
+    pinned = {"stabilization_freq", "dropout_rate"}
+    for params in _sample({"n_timesteps": 600, "learning_starts": 100, "pinned": pinned}, n_trials=3):
+        assert "stabilization_freq" not in params  # RL Zoo then keeps the -params value
+        assert "dropout_rate" not in params.get("policy_kwargs", {})
+        assert "stabilization_steps" in params
+
+
+def test_a_trial_without_phases_warns() -> None:
+    with pytest.warns(UserWarning, match=r"stabilization_freq=500 with learning_starts=5000 runs no stabilization phase"):
+        _sample({"n_timesteps": 600, "learning_starts": 5000, "stabilization_freq": 500, "pinned": {"stabilization_freq"}}, 1)

@@ -1,9 +1,10 @@
-from sb3_speq.speq.policies import DropoutEnsembleCritic, MlpPolicy, MultiInputPolicy, SPEQPolicy
+from sb3_speq.speq.policies import CnnPolicy, DropoutEnsembleCritic, MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
 from sb3_speq.speq.speq import SPEQ, NonFiniteLossError
 
 __all__ = [
     "SPEQ",
+    "CnnPolicy",
     "DropoutEnsembleCritic",
     "MlpPolicy",
     "MultiInputPolicy",

@@ -10,7 +10,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.preprocessing import get_action_dim
-from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, CombinedExtractor, FlattenExtractor, NatureCNN
 from stable_baselines3.common.type_aliases import Schedule
 from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
@@ -247,6 +247,27 @@ class SPEQPolicy(SACPolicy):
 
 
 MlpPolicy = SPEQPolicy
+
+
+class CnnPolicy(SPEQPolicy):
+    """
+    SPEQ policy for image observations: :class:`SPEQPolicy` with SB3's ``NatureCNN`` as the default
+    features extractor (phases then use the reference update: the critics' extractor has
+    parameters). Same parameters as :class:`SPEQPolicy`.
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Box,
+        lr_schedule: Schedule,
+        *args: Any,
+        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
+        **kwargs: Any,
+    ):
+        super().__init__(  # type: ignore[misc]
+            observation_space, action_space, lr_schedule, *args, features_extractor_class=features_extractor_class, **kwargs
+        )
 
 
 class MultiInputPolicy(SPEQPolicy):

@@ -16,13 +16,13 @@ from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
-from stable_baselines3.common.utils import polyak_update
+from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
 from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, target_subset, td_target
-from sb3_speq.speq.policies import MlpPolicy, MultiInputPolicy, SPEQPolicy
+from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
 from sb3_speq.speq.stabilization import FastStabilization, fast_path_unsupported, reference_update
 
@@ -31,6 +31,7 @@ SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 COMPILE_MIN_UPDATES = 10_000
 
 STABILIZATION_IMPLS = ("fast", "reference")
+EXPLORATIONS = ("sample", "mean")
 STABILIZATION_UPDATES = ("critic", "critic_actor", "actor")
 ACTOR_Q_REDUCTIONS = ("mean", "min")
 
@@ -56,16 +57,20 @@ class SPEQ(SAC):
     Q-Learning in High Update-To-Data Ratio Reinforcement Learning", RLC 2025.
     Reference implementation: https://github.com/CarloRomeo427/SPEQ
 
-    Parameters not listed here are SB3 SAC's and mean the same thing. Defaults follow the paper
-    (``learning_starts=5000`` random steps, F = 10,000, N = 75,000).
+    Parameters not listed here are SB3 SAC's and mean the same thing. The defaults are the paper's
+    settings shared by every environment (``learning_starts=5000`` random steps, F = 10,000,
+    N = 75,000, SAC's learning rate, batch size, gamma and tau). Per-environment settings (the MBPO
+    target entropy, the critics' dropout rate) live where SB3 keeps them, in the RL Zoo file
+    ``hyperparams/speq.yml`` and in :mod:`sb3_speq.presets`; the class defaults are SB3's target
+    entropy (``-dim(A)``) and a dropout rate of 0.01.
 
-    :param policy: The policy model to use (``MlpPolicy``, ``MultiInputPolicy``)
+    :param policy: The policy model to use (``MlpPolicy``, ``CnnPolicy``, ``MultiInputPolicy``)
     :param env: The environment to learn from (if registered in Gym, can be str)
     :param learning_rate: learning rate for the Adam optimizers (critics, actor, entropy coefficient)
     :param buffer_size: size of the replay buffer
     :param learning_starts: random-action steps before learning (and before the first phase)
     :param batch_size: mini-batch size, online and in phases
-    :param tau: the soft (Polyak) target update coefficient, online and in phases
+    :param tau: the soft (Polyak) target update coefficient in [0, 1], online and in phases
     :param gamma: the discount factor
     :param train_freq: update the model every ``train_freq`` steps
     :param gradient_steps: critic updates per rollout online (the UTD ratio; 1 for SPEQ)
@@ -105,6 +110,10 @@ class SPEQ(SAC):
         and DroQ's code) or ``"min"`` (SB3 SAC)
     :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
         target critics, resampled every update (``None``: all critics, as in SAC and SPEQ)
+    :param exploration: how actions are chosen after ``learning_starts``: ``"sample"`` (SAC's
+        sampling from the policy, the paper) or ``"mean"`` (the deterministic mean plus
+        ``action_noise``, clipped; the SMR reference code's exploration with
+        ``NormalActionNoise(0, 0.1)``)
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy, e.g. ``dropout_rate``,
@@ -117,6 +126,7 @@ class SPEQ(SAC):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
         "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SPEQPolicy
@@ -155,6 +165,7 @@ class SPEQ(SAC):
         sample_reuse: int = 1,
         actor_q_reduction: str = "mean",
         n_target_critics: int | None = None,
+        exploration: str = "sample",
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -187,8 +198,16 @@ class SPEQ(SAC):
         dropout_rate = (policy_kwargs or {}).get("dropout_rate", 0.01)
         if not isinstance(dropout_rate, float | int) or not 0.0 <= dropout_rate < 1.0:
             raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
-        if not 0.0 < tau <= 1.0:
-            raise ValueError(f"tau must be in (0, 1], got {tau!r}")
+        if isinstance(tau, bool) or not isinstance(tau, float | int) or not 0.0 <= tau <= 1.0:
+            raise ValueError(f"tau must be a number in [0, 1], got {tau!r}")
+        if exploration not in EXPLORATIONS:
+            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+        if isinstance(policy, type) and not issubclass(policy, SPEQPolicy):
+            raise ValueError(
+                f"policy must be one of {sorted(self.policy_aliases)} or a SPEQPolicy subclass, got {policy.__name__}: "
+                "SPEQ needs its dropout critics. A SAC checkpoint cannot be loaded as SPEQ; load it with SAC.load(), "
+                "or train SPEQ from scratch"
+            )
         if isinstance(env, str):
             env = maybe_make_env(env, verbose)
         if env is not None:
@@ -204,6 +223,9 @@ class SPEQ(SAC):
         self.sample_reuse = sample_reuse
         self.actor_q_reduction = actor_q_reduction
         self.n_target_critics = n_target_critics
+        self.exploration = exploration
+        #: phases due but not run yet (a callback stopped training at a boundary); saved with the model
+        self.pending_stabilization_phases = 0
         # Accounting, saved with the model (the paper's Table 1 counts each network update once)
         self.n_stabilization_phases = 0
         self.critic_updates_online = 0
@@ -239,8 +261,6 @@ class SPEQ(SAC):
             device=device,
             _init_setup_model=False,
         )
-        if self.env is not None:
-            self._check_schedule(self.env)
         if _init_setup_model:
             self._setup_model()
 
@@ -250,7 +270,8 @@ class SPEQ(SAC):
             return
         freq = self.train_freq
         steps = freq if isinstance(freq, int) else freq[0] if isinstance(freq, tuple) else freq.frequency
-        unit = "step" if isinstance(freq, int) else freq[1] if isinstance(freq, tuple) else freq.unit.value
+        unit = "step" if isinstance(freq, int) else freq[1] if isinstance(freq, tuple) else freq.unit
+        unit = unit.value if isinstance(unit, TrainFrequencyUnit) else unit  # a TrainFreq once set up
         if unit == TrainFrequencyUnit.STEP.value and self.stabilization_freq < int(steps) * env.num_envs:
             raise ValueError(
                 f"stabilization_freq must be >= train_freq steps x n_envs ({int(steps)} x {env.num_envs}), "
@@ -452,15 +473,17 @@ class SPEQ(SAC):
         _check_int("n_updates", n_updates, 0)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
             raise RuntimeError("stabilize() needs a non-empty replay buffer: collect transitions first")
+        if getattr(self, "_logger", None) is None:
+            # a model loaded (or built) without learn(): SB3 configures the logger in learn()
+            self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "SPEQ"))
+        if n_updates == 0:  # nothing to do is not a phase
+            nan = float("nan")
+            return {"updates": 0.0, "seconds": 0.0, "critic_loss_start": nan, "critic_loss_end": nan, "compiled": 0.0,
+                    "q_bias_before": nan, "q_bias_after": nan, "normalized_q_bias_before": nan,
+                    "normalized_q_bias_after": nan, "mc_return": nan}  # fmt: skip
         bias_before = q_bias(self)
         start = time.perf_counter()
         phase = self.n_stabilization_phases + 1
-        self.policy.set_training_mode(True)
-        self.critic_target.set_training_mode(self.policy.target_dropout)
-        if self.stabilization_updates == "critic":
-            self.actor.set_training_mode(False)
-
-        self._release_online_fused()  # the phase stacks the critics itself
         impl = self.stabilization_impl
         reason = fast_path_unsupported(self) if impl == "fast" else None
         if impl == "fast" and self.stabilization_updates != "critic":
@@ -473,63 +496,69 @@ class SPEQ(SAC):
         compiled = self.stabilization_compile is True or (
             self.stabilization_compile == "auto" and self.device.type == "cpu" and n_updates >= COMPILE_MIN_UPDATES
         )
-        fast = FastStabilization(self, compile=compiled) if impl == "fast" else None
-
+        counts_critic = self.stabilization_updates != "actor"
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
         # on GPU that would synchronise every update, so losses stay on the device, checked per block.
         check_finite = self.device.type == "cpu"
         block_size = 500
         losses = th.empty(block_size, device=self.device)
         first_loss = last_loss = float("nan")
+        fast: FastStabilization | None = None
         pbar = None
-        if progress_bar and n_updates > 0:
-            from tqdm.rich import tqdm
-
-            pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
+        done = i = 0
         try:
+            # everything the phase sets up is inside the try: a failure anywhere (a missing progress
+            # bar package, Ctrl-C, a bad loss) leaves every parameter in its own storage
+            self.policy.set_training_mode(True)
+            self.critic_target.set_training_mode(self.policy.target_dropout)
+            if self.stabilization_updates == "critic":
+                self.actor.set_training_mode(False)
+            self._release_online_fused()  # the phase stacks the critics itself
+            if progress_bar:
+                from tqdm.rich import tqdm
+
+                pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
+            if impl == "fast":
+                fast = FastStabilization(self, compile=compiled)
             done = 0
-            counts_critic = self.stabilization_updates != "actor"
             while done < n_updates:
                 block = min(block_size, n_updates - done)
-                applied, bad_value = block, float("nan")
-                try:
-                    for i in range(block):
-                        if fast is not None:
-                            losses[i] = fast.update(fast.sample_indices(), check_finite)
-                        else:
-                            losses[i] = reference_update(self, check_finite, self.stabilization_updates)
-                except NonFiniteLoss as error:
-                    applied, bad_value = i, error.value
-                values = losses[:applied].cpu().numpy()
+                for i in range(block):
+                    if fast is not None:
+                        losses[i] = fast.update(fast.sample_indices(), check_finite)
+                    else:
+                        losses[i] = reference_update(self, check_finite, self.stabilization_updates)
+                    # counted as each update is applied, so an interrupted phase counts what it did
+                    if counts_critic:
+                        self.critic_updates_stabilization += 1
+                values = losses[:block].cpu().numpy()
                 bad = np.flatnonzero(~np.isfinite(values))
-                if applied < block or bad.size > 0:
-                    # on CPU the bad update was not applied; on GPU the whole block was
-                    index = applied if applied < block else int(bad[0])
-                    self.critic_updates_stabilization += applied if counts_critic else 0
-                    if pbar is not None:
-                        pbar.close()
+                if bad.size > 0:  # on GPU: the block up to the bad update was applied
                     raise NonFiniteLossError(
-                        f"critic loss is {bad_value if applied < block else values[index]} in stabilization phase "
-                        f"{phase} at update {done + index + 1} of {n_updates}; training stopped"
-                        + ("" if check_finite else " (on GPU the block of updates up to it was applied)")
+                        f"critic loss is {values[bad[0]]} in stabilization phase {phase} at update "
+                        f"{done + int(bad[0]) + 1} of {n_updates}; training stopped (on GPU the block of updates "
+                        "up to it was applied)"
                     )
                 # windowed means: one batch's loss is too noisy to show the phase's curve
                 if done == 0:
                     first_loss = float(values.mean())
                 last_loss = float(values.mean())
                 done += block
-                if counts_critic:
-                    self.critic_updates_stabilization += block
                 if pbar is not None:
                     pbar.update(block)
+        except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
+            raise NonFiniteLossError(
+                f"critic loss is {error.value} in stabilization phase {phase} at update {done + i + 1} of {n_updates}; "
+                "training stopped"
+            ) from None
         finally:
             # whether the phase really ran compiled (compilation can fail and fall back)
             compiled = fast is not None and fast.fused is not None and fast.fused.compiled is not None
             if fast is not None:
                 fast.close()
-        if pbar is not None:
-            pbar.close()
-        self.policy.set_training_mode(False)
+            if pbar is not None:
+                pbar.close()
+            self.policy.set_training_mode(False)
 
         seconds = time.perf_counter() - start
         self.n_stabilization_phases = phase
@@ -599,6 +628,31 @@ class SPEQ(SAC):
         finally:
             self._release_online_fused()
 
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        if reset_num_timesteps:  # a new run: phases due in the previous one are not carried over
+            self.pending_stabilization_phases = 0
+        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if self.exploration == "sample" or self.num_timesteps < learning_starts:
+            return super()._sample_action(learning_starts, action_noise, n_envs)
+        # "mean": the deterministic action plus the action noise, clipped (SMR's exploration)
+        assert self._last_obs is not None
+        unscaled_action, _ = self.predict(self._last_obs, deterministic=True)
+        scaled_action = self.policy.scale_action(unscaled_action)
+        if action_noise is not None:
+            scaled_action = np.clip(scaled_action + action_noise(), -1, 1)
+        return self.policy.unscale_action(scaled_action), scaled_action
+
     def save(self, *args: Any, **kwargs: Any) -> None:
         self._release_online_fused()  # every parameter in its own storage, as SB3 saves them
         super().save(*args, **kwargs)
@@ -610,6 +664,9 @@ class SPEQ(SAC):
 
     def _setup_model(self) -> None:
         super()._setup_model()
+        # here rather than in __init__: SPEQ.load() restores the saved F and train_freq before this
+        if self.env is not None:
+            self._check_schedule(self.env)
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
         self._fused_online = None
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:

@@ -66,6 +66,8 @@ def _keep_policy_kwargs(objective: Any) -> Any:
     """
     RL Zoo replaces ``policy_kwargs`` with the sampled one; for SPEQ the sampled keys are merged
     into the YAML's instead, so e.g. a configured ``net_arch`` survives tuning of ``dropout_rate``.
+    The sampler also learns the budget (its F and N ranges scale with it) and which keys the user
+    pinned with ``-params`` (those are not sampled).
     """
 
     @functools.wraps(objective)
@@ -74,10 +76,24 @@ def _keep_policy_kwargs(objective: Any) -> Any:
             return objective(self, trial)
         from sb3_speq.zoo import hyperparams_opt
 
-        token = hyperparams_opt.BASE_POLICY_KWARGS.set(dict(self._hyperparams.get("policy_kwargs") or {}))
+        configured = dict(self._hyperparams.get("policy_kwargs") or {})
+        custom = dict(self.custom_hyperparams or {})
+        pinned = set(custom)
+        if "dropout_rate" in (custom.get("policy_kwargs") or {}):  # a dict, or the string RL Zoo evaluates later
+            pinned.add("dropout_rate")
+        token = hyperparams_opt.BASE_POLICY_KWARGS.set(configured)
+        experiment = hyperparams_opt.EXPERIMENT.set(
+            {
+                "n_timesteps": int(self.n_timesteps),
+                "learning_starts": int(self._hyperparams.get("learning_starts", 5_000)),
+                "stabilization_freq": self._hyperparams.get("stabilization_freq"),
+                "pinned": pinned,
+            }
+        )
         try:
             return objective(self, trial)
         finally:
+            hyperparams_opt.EXPERIMENT.reset(experiment)
             hyperparams_opt.BASE_POLICY_KWARGS.reset(token)
 
     return wrapper

@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import contextvars
+import warnings
 from typing import Any
 
 import optuna
 
 #: the configured ``policy_kwargs`` of the trial being sampled (set around RL Zoo's objective)
 BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("BASE_POLICY_KWARGS", default=None)
+#: the experiment of the trial being sampled: ``n_timesteps``, ``learning_starts`` and the keys the
+#: user pinned with ``-params`` (set around RL Zoo's objective)
+EXPERIMENT: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("EXPERIMENT", default=None)
 
 #: the paper's sweeps: F from 5k to 100k and N up to ~100k on Humanoid; the ranges extend below
-#: them so small environments and short budgets can be tuned too
+#: them so small environments and short budgets can be tuned too, and shrink with the budget
 STABILIZATION_FREQ_RANGE = (1_000, 50_000)
 STABILIZATION_STEPS_RANGE = (1_000, 150_000)
 DROPOUT_RATE_RANGE = (1e-4, 0.2)
@@ -19,9 +23,33 @@ LEARNING_RATE_RANGE = (1e-4, 1e-3)
 BATCH_SIZES = (64, 128, 256, 512)
 
 
+def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:
+    """
+    The F and N ranges searched for a budget of ``n_timesteps`` env steps.
+
+    F goes up to half the budget (so every trial runs at least two phases once learning has
+    started), and both ranges shrink by the same factor when the budget is below 100k, which keeps
+    the paper's ratio of phase updates to env steps within the search space.
+
+    :param n_timesteps: the trial's budget (``None``: the unscaled ranges)
+    :param n_envs: number of parallel envs (F is kept >= n_envs)
+    :return: ``(F_low, F_high), (N_low, N_high)``
+    """
+    (f_low, f_high), (n_low, n_high) = STABILIZATION_FREQ_RANGE, STABILIZATION_STEPS_RANGE
+    if n_timesteps is None or n_timesteps <= 0:
+        return (max(f_low, n_envs), max(f_high, n_envs)), (n_low, n_high)
+    scale = min(1.0, n_timesteps / (2 * f_high))
+    f_high = max(int(f_high * scale), n_envs, 1)
+    f_low = min(max(int(f_low * scale), n_envs, 1), f_high)
+    return (f_low, f_high), (max(int(n_low * scale), 1), max(int(n_high * scale), 1))
+
+
 def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     Sample SPEQ hyperparameters (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature).
+
+    A key given with ``-params`` on the command line is pinned: it is not sampled, so the trial
+    keeps the given value (RL Zoo would otherwise overwrite it with the sampled one).
 
     :param trial: the Optuna trial
     :param n_actions: action dimension (unused)
@@ -29,15 +57,31 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     :param additional_args: RL Zoo's extra arguments (unused)
     :return: keyword arguments for ``SPEQ``
     """
-    params = {
-        "stabilization_freq": trial.suggest_int("stabilization_freq", *STABILIZATION_FREQ_RANGE, log=True),
-        "stabilization_steps": trial.suggest_int("stabilization_steps", *STABILIZATION_STEPS_RANGE, log=True),
-        "dropout_rate": trial.suggest_float("dropout_rate", *DROPOUT_RATE_RANGE, log=True),
-        "learning_rate": trial.suggest_float("learning_rate", *LEARNING_RATE_RANGE, log=True),
-        "batch_size": trial.suggest_categorical("batch_size", BATCH_SIZES),
-    }
+    experiment = EXPERIMENT.get() or {}
+    pinned: set[str] = set(experiment.get("pinned", ()))
+    n_timesteps = experiment.get("n_timesteps")
+    freq_range, steps_range = phase_ranges(n_timesteps, n_envs)
+    params: dict[str, Any] = {}
+    if "stabilization_freq" not in pinned:
+        params["stabilization_freq"] = trial.suggest_int("stabilization_freq", *freq_range, log=True)
+    if "stabilization_steps" not in pinned:
+        params["stabilization_steps"] = trial.suggest_int("stabilization_steps", *steps_range, log=True)
+    if "dropout_rate" not in pinned:
+        params["dropout_rate"] = trial.suggest_float("dropout_rate", *DROPOUT_RATE_RANGE, log=True)
+    if "learning_rate" not in pinned:
+        params["learning_rate"] = trial.suggest_float("learning_rate", *LEARNING_RATE_RANGE, log=True)
+    if "batch_size" not in pinned:
+        params["batch_size"] = trial.suggest_categorical("batch_size", BATCH_SIZES)
     hyperparams = convert_speq_params(params)
-    hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)
+    if "stabilization_freq" in hyperparams:
+        hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)
+    freq = hyperparams.get("stabilization_freq", experiment.get("stabilization_freq"))
+    learning_starts = int(experiment.get("learning_starts", 5_000))
+    if n_timesteps and freq and freq > 0 and n_timesteps // freq * freq < max(learning_starts, freq):
+        warnings.warn(
+            f"SPEQ trial {trial.number}: stabilization_freq={freq} with learning_starts={learning_starts} runs no "
+            f"stabilization phase in n_timesteps={n_timesteps}: the trial tunes SAC with dropout critics, not SPEQ"
+        )
     return hyperparams
 
 
