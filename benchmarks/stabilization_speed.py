@@ -10,7 +10,7 @@ How fast is a stabilization phase? ``model.stabilize(n)`` against a plain refere
     sampling, an actor forward pass every update, dropout on in the target, ``torch.optim.Adam``
     defaults and a per-parameter Polyak loop.
 (b) ``sb3_speq``: ``SPEQ.stabilize(n)`` on a model holding the same buffer, twice: ``eager`` (the
-    written-out update, ``stabilization_compile=False``) and ``compiled`` (``stabilization_compile=True``,
+    autograd update, ``stabilization_compile=False``) and ``compiled`` (``stabilization_compile=True``,
     what the default ``"auto"`` uses on CPU for phases of 10,000 updates or more, e.g. the paper's
     75,000). The one-off compilation time is reported on its own.
 
@@ -213,9 +213,10 @@ def main() -> None:
         model = make_model(buffer, obs_dim, act_dim, args)
         model.stabilization_compile = False
         runs = {"reference": lambda n, ref=reference: [ref.update() for _ in range(n)], "eager": model.stabilize}
-        # ``stabilize(n)`` freezes the buffer once per phase (amortised over N = 75,000 updates in
-        # real runs); the per-update figure is the steady state, the freeze is reported on its own
-        freeze = statistics.median(timed(lambda n, m=model: m.stabilize(0), 1, device) for _ in range(3))
+        # ``stabilize(n)`` freezes the buffer and measures the Q-bias once per phase (amortised over
+        # N = 75,000 updates in real runs); the per-update figure is the steady state, that set-up
+        # (the time of a one-update phase) is reported on its own
+        freeze = statistics.median(timed(lambda n, m=model: m.stabilize(1), 1, device) for _ in range(3))
         compile_s = float("nan")
         if not args.no_compile:
             compiled = make_model(buffer, obs_dim, act_dim, args)
@@ -272,7 +273,7 @@ def main() -> None:
             cells += [f"{r[f'{k}_ms']:.2f}", f"{r[f'{k}_speedup']:.2f}x", f"{100 * r[f'{k}_fraction_of_limit']:.0f}%"]  # type: ignore[operator]
         print("| " + " | ".join(cells) + f" | {r['limit_ms']:.2f} |")
     for r in results:
-        setup = f"phase set-up (buffer freeze + actor pass over {args.buffer_size:,} states)"
+        setup = f"phase set-up (buffer freeze + actor pass over {args.buffer_size:,} states, Q-bias)"
         print(f"  {r['problem']}: {setup} {r['phase_setup_s']:.2f} s, compilation {r['compile_s']:.1f} s (once)")
         if "full_phase_75000_s" in r:
             print(f"  full 75,000-update {r['problem']} phase: {r['full_phase_75000_s']:.1f} s")

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch as th
 
-from sb3_speq.common.dropout import dropout_, dropped_positions
+from sb3_speq.common.dropout import MaskSampler, dropped_positions
 
 
 @pytest.mark.parametrize("p", [1e-3, 0.01, 0.1, 0.25])
@@ -38,26 +38,36 @@ def test_mask_is_uniform_over_positions_and_not_clustered() -> None:
 
 
 @pytest.mark.parametrize("method", ["sparse", "torch"])
-def test_dropout_scale_and_independent_masks_per_critic(method: str) -> None:
-    x = th.ones(2, 512, 256)
-    scale = dropout_(x, 0.1, method)
-    assert scale == pytest.approx(1 / 0.9)
-    kept = x != 0
-    assert abs(kept.float().mean().item() - 0.9) < 0.005
-    # critic 0 and critic 1 see different masks with the right overlap: P(both dropped) = p^2
-    both = (~kept[0] & ~kept[1]).float().mean().item()
-    assert abs(both - 0.01) < 0.002
+@pytest.mark.parametrize("reuse", [False, True])
+def test_masks_scale_rate_and_independence_per_critic(method: str, reuse: bool) -> None:
+    sampler = MaskSampler(0.1, method, reuse=reuse)
+    previous = None
+    for _ in range(3):  # a reused buffer rewrites the old dropped positions correctly
+        mask = sampler.draw((2, 512, 256), th.device("cpu")).clone()
+        values = mask.unique()
+        assert len(values) == 2 and values[0] == 0.0 and values[1] == pytest.approx(1 / 0.9)
+        kept = mask != 0
+        assert abs(kept.float().mean().item() - 0.9) < 0.005
+        # critic 0 and critic 1 see different masks with the right overlap: P(both dropped) = p^2
+        both = (~kept[0] & ~kept[1]).float().mean().item()
+        assert abs(both - 0.01) < 0.002
+        if previous is not None:  # consecutive draws are independent too
+            assert abs((~kept & ~previous).float().mean().item() - 0.01) < 0.002
+        previous = kept
 
 
-def test_sparse_dropout_gradient_is_masked() -> None:
-    # the critic applies dropout in place to a matmul output; autograd must see the mask
-    w = th.ones(8, 64, requires_grad=True)
-    h = th.ones(100, 8) @ w
-    dropout_(h, 0.3, "sparse")
-    h.sum().backward()
-    # every weight column receives gradient from the rows where its unit was kept
-    kept_rows = (h != 0).sum(dim=0).float()
-    th.testing.assert_close(w.grad, kept_rows.expand(8, -1))
+def test_critic_masks_follow_the_modes_and_change_every_forward() -> None:
+    from sb3_speq import SPEQ
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", policy_kwargs={"dropout_rate": 0.2, "net_arch": [64]}, seed=0)
+    critic = model.critic
+    critic.set_training_mode(True)
+    first, second = critic.dropout_masks(32), critic.dropout_masks(32)
+    assert first is not None and second is not None and not th.equal(first[0], second[0])
+    x = th.randn(32, 4)
+    assert not th.equal(critic.q_values(x), critic.q_values(x))
+    critic.set_training_mode(False)
+    assert critic.dropout_masks(32) is None and th.equal(critic.q_values(x), critic.q_values(x))
 
 
 def test_pool_draws_independent_masks_at_the_right_rate() -> None:

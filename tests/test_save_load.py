@@ -63,7 +63,7 @@ def test_resume_after_a_boundary_at_the_end_of_the_first_run(tmp_path) -> None:
 
 
 def test_checkpoint_saved_mid_training_loads_and_training_goes_on(tmp_path) -> None:
-    """A save() from a callback in the middle of learn() (online critics on the fused update)."""
+    """A save() from a callback in the middle of learn() loads, and training goes on."""
     from stable_baselines3.common.callbacks import CheckpointCallback
 
     model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())

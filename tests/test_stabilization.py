@@ -111,29 +111,6 @@ def test_fast_path_matches_reference_with_several_envs() -> None:
     assert losses[1] == pytest.approx(losses[0], rel=1e-3)
 
 
-def test_online_fused_update_matches_autograd() -> None:
-    """Online training (train()) with the written-out critic update against SB3-style autograd."""
-    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
-    restore = same_start(model)
-    start = snapshot(model.policy)
-    results = []
-    for impl in ("reference", "fast"):
-        restore()
-        model.stabilization_impl = impl  # "reference" also keeps online training on autograd
-        np.random.seed(5)
-        th.manual_seed(5)
-        model.train(gradient_steps=10, batch_size=model.batch_size)
-        assert (model._fused_online is not None) == (impl == "fast")
-        results.append([p.detach().clone() for p in model.policy.parameters()])
-        model._release_online_fused()
-    # float rounding (a different summation order) grows slowly through Adam's normalisation; an
-    # error in the update (one Adam step is 3e-4 here) would show at once
-    for a, b in zip(*results):
-        th.testing.assert_close(a, b, rtol=1e-3, atol=3e-5)
-        assert float((a - b).abs().mean()) < 1e-5
-    assert all(not th.equal(a, b) for a, b in zip(start, results[1]))  # every network was trained
-
-
 @pytest.mark.parametrize("impl", ["fast", "reference"])
 def test_online_targets_are_polyak_averages(impl: str) -> None:
     model = trained(tau=0.3, stabilization_impl=impl)

@@ -84,31 +84,49 @@ class PositionPool:
         return chunk - index * self.numel if index else chunk
 
 
-def dropout_(x: th.Tensor, p: float, method: str = "auto", pool: PositionPool | None = None) -> float:
+class MaskSampler:
     """
-    Zero each element of ``x`` in place with probability ``p`` and return the inverted-dropout
-    scale ``1 / (1 - p)`` that is still to be applied to the kept elements.
+    Inverted-dropout masks for activations of a given shape: 0 where a unit is dropped, ``1 / (1 - p)``
+    where it is kept, each element dropped independently with probability ``p``.
 
-    Leaving the scale to the caller lets a following LayerNorm absorb it exactly:
-    ``LayerNorm(c * x, eps) == LayerNorm(x, eps / c**2)``. In place is autograd-safe on the output
-    of a matmul, which saves its inputs, not its output, for the backward pass.
-
-    :param x: activations, modified in place
     :param p: drop probability, in [0, 1)
-    :param method: ``"sparse"`` (geometric positions), ``"torch"`` (one Bernoulli draw per element
-        with torch's generator) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, where it is
-        measured faster, torch otherwise (on CUDA the dense Philox sampler is fast and needs no host
+    :param method: ``"sparse"`` (the dropped positions drawn as geometric gaps, see
+        :func:`dropped_positions`), ``"torch"`` (one Bernoulli draw per element with torch's
+        generator) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, where it is measured
+        faster, torch otherwise (on CUDA the dense Philox sampler is fast and needs no host
         synchronisation)
-    :param pool: where the sparse method takes its positions from (drawn in bulk); ``None`` draws
-        them for this mask alone
-    :return: the scale ``1 / (1 - p)``
+    :param reuse: keep one buffer per shape and rewrite only the positions that change (the
+        previous and the new dropped ones) instead of allocating a mask per draw. A reused mask is
+        overwritten by the next draw of the same shape, so only a caller that is done with a mask
+        before drawing the next one (a phase update) may ask for it
     """
-    if p == 0.0:
-        return 1.0
-    if method == "sparse" or (method == "auto" and x.device.type == "cpu" and p <= SPARSE_MAX_RATE):
-        positions = pool.next() if pool is not None else dropped_positions(x.numel(), p, device=x.device)
-        # ``put_`` takes flat indices on ``x`` itself, so autograd sees an in-place op on ``x``, not on a view
-        x.put_(positions, th.zeros((), dtype=x.dtype, device=x.device).expand(positions.numel()))
-    else:
-        x.mul_(th.empty_like(x).bernoulli_(1.0 - p))
-    return 1.0 / (1.0 - p)
+
+    def __init__(self, p: float, method: str = "auto", reuse: bool = False):
+        self.p, self.method, self.reuse = p, method, reuse
+        self.scale = 1.0 / (1.0 - p)
+        self._pools: dict[tuple[int, th.device], PositionPool] = {}
+        self._buffers: dict[tuple[tuple[int, ...], th.device, th.dtype], tuple[th.Tensor, th.Tensor | None]] = {}
+
+    def sparse(self, device: th.device) -> bool:
+        """Whether masks on ``device`` are drawn as geometric positions."""
+        return self.method == "sparse" or (self.method == "auto" and device.type == "cpu" and self.p <= SPARSE_MAX_RATE)
+
+    def draw(self, shape: tuple[int, ...], device: th.device, dtype: th.dtype = th.float32) -> th.Tensor:
+        """A new mask of ``shape`` (int64 positions are drawn on ``device``)."""
+        if not self.sparse(device):
+            return th.empty(shape, device=device, dtype=dtype).bernoulli_(1.0 - self.p).mul_(self.scale)
+        numel = math.prod(shape)
+        pool = self._pools.get((numel, device))
+        if pool is None:
+            pool = self._pools[(numel, device)] = PositionPool(numel, self.p, device)
+        positions = pool.next()
+        key = (shape, device, dtype)
+        if self.reuse and key in self._buffers:
+            mask, previous = self._buffers[key]
+            mask.view(-1).index_fill_(0, previous, self.scale)  # type: ignore[arg-type]
+        else:
+            mask = th.full(shape, self.scale, device=device, dtype=dtype)
+        mask.view(-1).index_fill_(0, positions, 0.0)
+        if self.reuse:
+            self._buffers[key] = (mask, positions)
+        return mask

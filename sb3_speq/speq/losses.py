@@ -27,7 +27,18 @@ def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th
 
 
 def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
-    """Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss)."""
+    """
+    Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss).
+
+    The one definition of the critics' loss: online updates, the reference phase and the fast phase
+    (eager and compiled) all look it up here when they run, and autograd differentiates it, so
+    changing this function (or assigning another one to ``sb3_speq.speq.losses.critic_loss``)
+    changes every path.
+
+    :param current_q: ``(n_critics, batch, 1)`` online Q-values
+    :param target_q: ``(batch, 1)`` TD targets (no gradient)
+    :return: the loss (0-dim)
+    """
     return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
 
 

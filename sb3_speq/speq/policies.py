@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch as th
@@ -16,11 +17,49 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from sb3_speq.common.dropout import PositionPool, dropout_
+from sb3_speq.common.dropout import MaskSampler
 
 DROPOUT_METHODS = ("auto", "sparse", "torch")
 #: ``nn.LayerNorm``'s default epsilon
 _LN_EPS = 1e-5
+
+
+def ensemble_forward(
+    h: th.Tensor,
+    weights: Sequence[th.Tensor],
+    biases: Sequence[th.Tensor],
+    ln_weights: Sequence[th.Tensor],
+    ln_biases: Sequence[th.Tensor],
+    masks: Sequence[th.Tensor] | None = None,
+    activation: Callable[[th.Tensor], th.Tensor] = F.relu,
+) -> th.Tensor:
+    """
+    The critics' forward pass, as a function of their stacked parameters: every hidden layer is
+    ``Linear -> Dropout -> LayerNorm -> activation`` (DroQ), the output layer ``Linear``, all
+    ``n`` critics in one batched matmul per layer.
+
+    This is the one definition of the critic. The module calls it with its parameters and fresh
+    masks; the stabilization phase calls it, eager or compiled, on the same parameters with masks
+    it draws outside the compiled graph.
+
+    :param h: ``(n, batch, in)`` input of each critic
+    :param weights: per layer, ``(n, in, out)``
+    :param biases: per layer, ``(n, 1, out)``
+    :param ln_weights: per hidden layer, ``(n, 1, out)`` (empty: no LayerNorm)
+    :param ln_biases: per hidden layer, ``(n, 1, out)``
+    :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks (0 or
+        ``1 / (1 - p)``), or ``None`` for no dropout
+    :param activation: the hidden activation
+    :return: ``(n, batch, 1)`` Q-values
+    """
+    for idx in range(len(weights) - 1):
+        h = th.baddbmm(biases[idx], h, weights[idx])
+        if masks is not None:
+            h = h * masks[idx]
+        if ln_weights:
+            h = th.addcmul(ln_biases[idx], F.layer_norm(h, h.shape[-1:], eps=_LN_EPS), ln_weights[idx])
+        h = activation(h)
+    return th.baddbmm(biases[-1], h, weights[-1])
 
 
 class DropoutEnsembleCritic(BaseModel):
@@ -31,7 +70,8 @@ class DropoutEnsembleCritic(BaseModel):
     The networks are stored stacked, one tensor of shape ``(n_critics, ...)`` per layer, and run
     as one batched matmul. This computes exactly what ``n_critics`` separate networks compute
     (each has its own weights and its own dropout mask) with a fraction of the kernel launches
-    and optimizer tensors; it is the fused form the stabilization phase spends its time in.
+    and optimizer tensors. The forward pass is :func:`ensemble_forward`, which the stabilization
+    phase also calls on the same parameters.
 
     ``forward`` returns a tuple of ``(batch, 1)`` tensors, one per critic, like SB3's
     ``ContinuousCritic``, so SB3 code that consumes critics works unchanged.
@@ -79,8 +119,8 @@ class DropoutEnsembleCritic(BaseModel):
         self.layer_norm = layer_norm
         self.dropout_method = dropout_method
         self.activation = activation_fn()
-        # pre-drawn dropout positions per activation size (randomness, not state: never saved)
-        self._pools: dict[int, PositionPool] = {}
+        # draws the dropout masks (randomness, not state: never saved)
+        self._sampler = MaskSampler(dropout_rate, dropout_method)
 
         sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
         self.weights = nn.ParameterList()
@@ -96,39 +136,43 @@ class DropoutEnsembleCritic(BaseModel):
                 self.ln_weights.append(nn.Parameter(th.ones(n_critics, 1, n_out)))
                 self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
 
-    def _pool(self, h: th.Tensor) -> PositionPool | None:
-        if self.dropout_rate == 0.0 or h.device.type != "cpu":
-            return None
-        pool = self._pools.get(h.numel())
-        if pool is None or pool.p != self.dropout_rate:
-            pool = self._pools[h.numel()] = PositionPool(h.numel(), self.dropout_rate, h.device)
-        return pool
-
     @property
     def n_hidden(self) -> int:
         return len(self.weights) - 1
 
+    def dropout_masks(self, batch: int, n: int | None = None, sampler: MaskSampler | None = None) -> list[th.Tensor] | None:
+        """
+        Fresh inverted-dropout masks for one forward pass, one ``(n, batch, width)`` tensor per hidden
+        layer, drawn independently for every critic, unit and sample (``None`` in eval mode or
+        without dropout).
+
+        :param batch: batch size
+        :param n: critics the masks are for (default ``n_critics``)
+        :param sampler: where to draw them from (default: the module's own, a fresh mask per draw)
+        """
+        if not self.training or self.dropout_rate == 0.0:
+            return None
+        if sampler is None:
+            if (self._sampler.p, self._sampler.method) != (self.dropout_rate, self.dropout_method):
+                self._sampler = MaskSampler(self.dropout_rate, self.dropout_method)
+            sampler = self._sampler
+        n = self.n_critics if n is None else n
+        weight = self.weights[0]
+        return [sampler.draw((n, batch, w.shape[-1]), weight.device, weight.dtype) for w in self.weights[:-1]]
+
     def q_values(self, qvalue_input: th.Tensor) -> th.Tensor:
         """
-        All Q-values from already extracted ``[features, actions]``.
+        All Q-values from already extracted ``[features, actions]``, with fresh dropout masks in
+        training mode.
 
         :param qvalue_input: ``(batch, features_dim + action_dim)``, or
             ``(n_critics, batch, ...)`` to give each critic its own input
         :return: ``(n_critics, batch, 1)``
         """
         h = qvalue_input if qvalue_input.dim() == 3 else qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
-        for idx in range(self.n_hidden):
-            h = th.baddbmm(self.biases[idx], h, self.weights[idx])
-            scale = dropout_(h, self.dropout_rate, self.dropout_method, self._pool(h)) if self.training else 1.0
-            if self.layer_norm:
-                # LayerNorm(scale * h, eps) == LayerNorm(h, eps / scale**2): the dropout scale is
-                # applied exactly without another pass over the activations
-                h = F.layer_norm(h, h.shape[-1:], eps=_LN_EPS / scale**2)
-                h = th.addcmul(self.ln_biases[idx], h, self.ln_weights[idx])
-            elif scale != 1.0:
-                h = h * scale
-            h = self.activation(h)
-        return th.baddbmm(self.biases[-1], h, self.weights[-1])
+        masks = self.dropout_masks(h.shape[1])
+        params = (list(self.weights), list(self.biases), list(self.ln_weights), list(self.ln_biases))
+        return ensemble_forward(h, *params, masks=masks, activation=self.activation)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
         # Learn the features extractor using the policy loss only

@@ -20,8 +20,8 @@ from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.common.diagnostics import q_bias
-from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
-from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, target_subset, td_target
+from sb3_speq.speq import losses
+from sb3_speq.speq.losses import NonFiniteLoss, target_subset, td_target
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
 from sb3_speq.speq.stabilization import FastStabilization, fast_path_unsupported, reference_update
@@ -92,10 +92,14 @@ class SPEQ(SAC):
         multiple of it (0 disables phases, which leaves SAC with dropout critics, i.e. DroQ's
         architecture at UTD ``gradient_steps``)
     :param stabilization_steps: the paper's N: critic updates per phase
-    :param stabilization_impl: ``"fast"`` (default) or ``"reference"``: two implementations of the
-        same phase update; the reference one is plain SB3 code kept to test the fast one against
-    :param stabilization_compile: run the phase update compiled with ``torch.compile`` (same
-        computation, fused loops; about 1.3x faster on CPU, see docs/performance.md): ``True``,
+    :param stabilization_impl: how a phase runs its updates: ``"fast"`` (default: the buffer frozen
+        into one device tensor, the frozen actor's Gaussian precomputed) or ``"reference"`` (SB3's
+        ``replay_buffer.sample`` and the online critic update, kept to test the fast one against).
+        Both compute the same update from the same forward pass and loss; online training is the
+        same for both
+    :param stabilization_compile: compute the phase's loss (and, through autograd, its gradient)
+        with ``torch.compile`` (same computation, fused loops; CUDA graphs on GPU; see
+        docs/performance.md): ``True``,
         ``False``, or ``"auto"`` (default): on CPU for phases of at least 10,000 updates, where the
         few seconds of compilation (once per process) pay for themselves. Falls back to the eager
         update, with a warning, when compilation fails (e.g. no C++ compiler)
@@ -130,8 +134,6 @@ class SPEQ(SAC):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SPEQPolicy
-    #: the online written-out critic update, kept between updates (see ``_online_fused_update``)
-    _fused_online: FusedCriticUpdate | None = None
 
     def __init__(
         self,
@@ -318,7 +320,6 @@ class SPEQ(SAC):
         """
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
-        self._fused_online = self._online_fused_update()
         optimizers = [self.actor.optimizer, self.critic.optimizer]
         if self.ent_coef_optimizer is not None:
             optimizers += [self.ent_coef_optimizer]
@@ -353,36 +354,6 @@ class SPEQ(SAC):
             self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
         self._record_counters()
 
-    def _online_fused_update(self) -> FusedCriticUpdate | None:
-        """
-        The written-out critic update (:mod:`sb3_speq.speq.fused`) for online training, kept between
-        updates and rebuilt when it no longer matches the policy; ``None`` where it does not apply
-        (``stabilization_impl="reference"``, a features extractor with parameters, a critic it
-        cannot write out).
-        """
-        fused = self._fused_online
-        target_dropout = self.critic_target.training
-        if fused is not None and fused.valid_for(self.critic.optimizer, target_dropout):
-            fused.refresh_optimizer_state()
-            return fused
-        self._release_online_fused()
-        critic, critic_target = self.policy.critic, self.policy.critic_target
-        if self.stabilization_impl != "fast" or fused_unsupported(critic, critic_target) is not None:
-            return None
-        for module in (critic, critic_target):
-            if any(True for _ in module.features_extractor.parameters()):
-                return None
-        self._fused_online = FusedCriticUpdate(
-            critic, critic_target, critic.optimizer, self.tau, target_dropout=target_dropout
-        )
-        return self._fused_online
-
-    def _release_online_fused(self) -> None:
-        """The parameters own their storage again (end of learn(), before save() and phases)."""
-        if self._fused_online is not None:
-            self._fused_online.close()
-        self._fused_online = None
-
     def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True, polyak: bool = False) -> float:
         """
         One SAC critic update on a batch, and the Polyak step of the targets if ``polyak``; skips
@@ -398,27 +369,9 @@ class SPEQ(SAC):
             discount = (1 - replay_data.dones) * discounts
             return td_target(replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), ent_coef, subset)
 
-        fused = self._fused_online
-        if fused is not None:
-            with th.no_grad():
-                features = self.critic.extract_features(replay_data.observations, self.critic.features_extractor)
-                next_features = self.critic_target.extract_features(
-                    replay_data.next_observations, self.critic_target.features_extractor
-                )
-            try:
-                loss_tensor = fused.update_eager(
-                    th.cat([features, replay_data.actions], dim=1),
-                    th.cat([next_features, next_actions], dim=1),
-                    target,
-                    check_finite,
-                    polyak=polyak,
-                )
-            except NonFiniteLoss as error:
-                return error.value
-            return loss_tensor.item()
         with th.no_grad():
             target_q = target(th.stack(self.critic_target(replay_data.next_observations, next_actions)))
-        loss = critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
+        loss = losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
         value = loss.item()
         if check_finite and not np.isfinite(value):
             return value
@@ -513,7 +466,6 @@ class SPEQ(SAC):
             self.critic_target.set_training_mode(self.policy.target_dropout)
             if self.stabilization_updates == "critic":
                 self.actor.set_training_mode(False)
-            self._release_online_fused()  # the phase stacks the critics itself
             if progress_bar:
                 from tqdm.rich import tqdm
 
@@ -553,7 +505,7 @@ class SPEQ(SAC):
             ) from None
         finally:
             # whether the phase really ran compiled (compilation can fail and fall back)
-            compiled = fast is not None and fast.fused is not None and fast.fused.compiled is not None
+            compiled = fast is not None and fast.compiled
             if fast is not None:
                 fast.close()
             if pbar is not None:
@@ -616,17 +568,14 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
-        try:
-            return super().learn(
-                total_timesteps=total_timesteps,
-                callback=callback,
-                log_interval=log_interval,
-                tb_log_name=tb_log_name,
-                reset_num_timesteps=reset_num_timesteps,
-                progress_bar=progress_bar,
-            )
-        finally:
-            self._release_online_fused()
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
 
     def _setup_learn(
         self,
@@ -653,10 +602,6 @@ class SPEQ(SAC):
             scaled_action = np.clip(scaled_action + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled_action), scaled_action
 
-    def save(self, *args: Any, **kwargs: Any) -> None:
-        self._release_online_fused()  # every parameter in its own storage, as SB3 saves them
-        super().save(*args, **kwargs)
-
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
         if self.env is not None:
@@ -668,14 +613,13 @@ class SPEQ(SAC):
         if self.env is not None:
             self._check_schedule(self.env)
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
-        self._fused_online = None
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
             # SB3's Adam for log(alpha), as one fused kernel (same update rule)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
 
     def _excluded_save_params(self) -> list[str]:
-        # parameter lists and the online fused update are rebuilt from the policy, never saved
-        excluded = ["_warned_fallback", "_actor_params", "_fused_online"]
+        # parameter lists are rebuilt from the policy, never saved
+        excluded = ["_warned_fallback", "_actor_params"]
         return [*super()._excluded_save_params(), *excluded]
 
 

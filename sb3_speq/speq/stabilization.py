@@ -7,7 +7,9 @@ buffer, draw ``a' ~ pi(.|s')`` from the frozen current policy, regress every cri
 summed over critics, take one step of the critics' (shared) optimizer, Polyak-update the targets.
 The actor and the entropy coefficient are not touched.
 
-Two implementations compute this:
+Two implementations compute this, from the same forward pass
+(:func:`~sb3_speq.speq.policies.ensemble_forward`) and the same loss
+(:func:`~sb3_speq.speq.losses.critic_loss`), with gradients from autograd:
 
 - :func:`reference_update`, the update written plainly with SB3's pieces (``replay_buffer.sample``, the
   model's online SAC critic update, ``polyak_update``). It works for every buffer, policy and feature
@@ -16,12 +18,16 @@ Two implementations compute this:
   into one tensor on the device (one gather per mini-batch), the frozen actor's Gaussian for every
   next state computed once per phase with fresh noise drawn every update (the policy cannot change
   during a phase, so this is exact in distribution), the critics run as one batched network,
-  ``_foreach_lerp_`` for the targets, and no host synchronisation in the loop on GPU.
+  dropout masks drawn outside the loss by the geometric sampler, and the loss, :func:`phase_loss`,
+  a pure function that runs eager for short phases and compiled with ``torch.compile`` for long
+  ones (CUDA graphs on GPU); the optimizer's own ``step()`` and ``_foreach_lerp_`` for the targets.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -29,9 +35,10 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_speq.speq.fused import FusedCriticUpdate, fused_unsupported
-from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, squashed_sample, target_subset, td_target
-from sb3_speq.speq.policies import DropoutEnsembleCritic
+from sb3_speq.common.dropout import MaskSampler
+from sb3_speq.speq import losses
+from sb3_speq.speq.losses import NonFiniteLoss, squashed_sample, target_subset, td_target
+from sb3_speq.speq.policies import DropoutEnsembleCritic, ensemble_forward
 
 if TYPE_CHECKING:
     from sb3_speq.speq.speq import SPEQ
@@ -85,6 +92,74 @@ def fast_path_unsupported(model: SPEQ) -> str | None:
     return None
 
 
+#: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
+_COMPILED: dict[str, Callable[..., th.Tensor]] = {}
+_COMPILE_FAILED: list[str] = []
+
+
+def phase_loss(
+    params: Sequence[th.Tensor],
+    target_params: Sequence[th.Tensor],
+    rows: th.Tensor,
+    noise: th.Tensor,
+    masks: Sequence[th.Tensor] | None,
+    target_masks: Sequence[th.Tensor] | None,
+    ent_coef: th.Tensor,
+    subset: th.Tensor | None,
+    widths: tuple[int, ...],
+    n_layers: int,
+) -> th.Tensor:
+    """
+    The critic loss of one phase update, a pure function of the parameters and the batch (what
+    ``torch.compile`` compiles; autograd gives its gradient).
+
+    :param params: the online critics' parameters in the module's order (weights, biases,
+        LayerNorm weights, LayerNorm biases; each ``(n_critics, ...)``)
+    :param target_params: the target critics' parameters, same order
+    :param rows: ``(batch, width)`` rows of the frozen buffer (layout in :class:`FastStabilization`)
+    :param noise: ``(batch, A)`` standard normal noise for the next actions
+    :param masks: the online critics' dropout masks per hidden layer (``None``: no dropout)
+    :param target_masks: the target critics' dropout masks (``None``: no dropout in the target)
+    :param ent_coef: alpha (a tensor, so a new value does not recompile)
+    :param subset: target critics the minimum is taken over (``None``: all)
+    :param widths: the column widths of ``rows``
+    :param n_layers: linear layers per critic
+    :return: the loss (0-dim)
+    """
+    n_critics = params[0].shape[0]
+    online_input = rows[:, : widths[0] + widths[1]].expand(n_critics, -1, -1)
+    _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(widths, dim=1)
+    with th.no_grad():
+        next_actions, next_log_prob = squashed_sample(mean, std, log_density_const, noise)
+        target_input = th.cat([next_features, next_actions], dim=1).expand(n_critics, -1, -1)
+        next_q = ensemble_forward(target_input, *_layers(target_params, n_layers), masks=target_masks)
+        target_q = td_target(rewards, discounts, next_q, next_log_prob, ent_coef, subset)
+    return losses.critic_loss(ensemble_forward(online_input, *_layers(params, n_layers), masks=masks), target_q)
+
+
+def _layers(
+    params: Sequence[th.Tensor], n_layers: int
+) -> tuple[Sequence[th.Tensor], Sequence[th.Tensor], Sequence[th.Tensor], Sequence[th.Tensor]]:
+    n_ln = (len(params) - 2 * n_layers) // 2
+    return (
+        params[:n_layers],
+        params[n_layers : 2 * n_layers],
+        params[2 * n_layers : 2 * n_layers + n_ln],
+        params[2 * n_layers + n_ln :],
+    )
+
+
+def compiled_phase_loss(device: th.device) -> Callable[..., th.Tensor] | None:
+    """:func:`phase_loss` compiled for ``device`` (once per process), ``None`` if compiling failed before."""
+    if _COMPILE_FAILED:
+        return None
+    if device.type not in _COMPILED:
+        # CUDA graphs on GPU (LeanRL's route): the update's many small kernels launched as one graph
+        mode = "reduce-overhead" if device.type == "cuda" else None
+        _COMPILED[device.type] = th.compile(phase_loss, dynamic=False, mode=mode)
+    return _COMPILED[device.type]
+
+
 class FastStabilization:
     """
     The stabilization phase's fast path: the replay buffer frozen into one device tensor.
@@ -94,7 +169,8 @@ class FastStabilization:
     ``s'`` and ``c = -sum(log sigma) - A/2 log(2 pi)`` the constant part of its log-density.
 
     :param model: the SPEQ model; its replay buffer, actor and entropy coefficient are read once
-    :param compile: run the update compiled with ``torch.compile`` (see :mod:`sb3_speq.speq.fused`)
+    :param compile: compute the loss with :func:`phase_loss` compiled by ``torch.compile`` (falls back
+        to eager, with a warning, when compilation fails, e.g. without a C++ compiler)
     """
 
     def __init__(self, model: SPEQ, compile: bool = False):
@@ -111,31 +187,25 @@ class FastStabilization:
         self.ent_coef = model.current_ent_coef()
         self.params: list[th.Tensor] = list(self.critic.parameters())
         self.target_params: list[th.Tensor] = list(self.critic_target.parameters())
+        self.n_layers = len(self.critic.weights)
         buffer = model.replay_buffer
         assert buffer is not None
         self.n_envs = buffer.n_envs
         self.upper_bound = buffer.buffer_size if buffer.full else buffer.pos
         self.table, self.widths = self._freeze(model)
         self.action_dim = self.widths[1]
-        self.input_dim = self.widths[0] + self.widths[1]
-        #: the written-out forward/backward pass (:mod:`sb3_speq.speq.fused`) when the critics allow it
-        self.fused: FusedCriticUpdate | None = None
-        self.fused_unsupported = fused_unsupported(self.critic, self.critic_target)
-        if self.fused_unsupported is None:
-            self.fused = FusedCriticUpdate(
-                self.critic,
-                self.critic_target,
-                self.optimizer,
-                self.tau,
-                target_dropout=self.critic_target.training,
-                compile=compile,
-            )
+        # masks are consumed by one update before the next is drawn, so their buffers can be reused
+        self.sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.target_sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.loss_fn: Callable[..., th.Tensor] = phase_loss
+        if compile:
+            self.loss_fn = compiled_phase_loss(self.device) or phase_loss
+        #: whether the loss runs compiled (False after a failed compilation)
+        self.compiled = self.loss_fn is not phase_loss
 
     def close(self) -> None:
-        """End of the phase: release what the fused update holds (call once, also after an error)."""
-        if self.fused is not None:
-            self.fused.close()
-            self.fused = None
+        """End of the phase: nothing is left attached to the modules (call once, also after an error)."""
+        self.optimizer.zero_grad(set_to_none=True)
 
     @th.no_grad()
     def _freeze(self, model: SPEQ) -> tuple[th.Tensor, tuple[int, ...]]:
@@ -219,15 +289,19 @@ class FastStabilization:
         rows = self.table.index_select(0, indices)
         noise = th.randn(self.batch_size, self.action_dim, device=self.device)
         subset = target_subset(self.critic.n_critics, self.n_target, self.device)
-        if self.fused is not None:
-            return self.fused.update(rows, self.widths, noise, self.ent_coef, subset, check_finite)
-        critic_input = rows[:, : self.input_dim]
-        _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(self.widths, dim=1)
-        with th.no_grad():
-            next_actions, next_log_prob = squashed_sample(mean, std, log_density_const, noise)
-            next_q = self.critic_target.q_values(th.cat([next_features, next_actions], dim=1))
-            target_q = td_target(rewards, discounts, next_q, next_log_prob, self.ent_coef, subset)
-        loss = critic_loss(self.critic.q_values(critic_input), target_q)
+        masks = self.critic.dropout_masks(self.batch_size, sampler=self.sampler)
+        target_masks = self.critic_target.dropout_masks(self.batch_size, sampler=self.target_sampler)
+        args = (self.params, self.target_params, rows, noise, masks, target_masks, self.ent_coef, subset)
+        try:
+            loss = self.loss_fn(*args, self.widths, self.n_layers)
+        except Exception as error:
+            if not self.compiled:
+                raise
+            # compiling needs a working C++ toolchain; never fail a run over it
+            _COMPILE_FAILED.append(repr(error))
+            warnings.warn(f"SPEQ: torch.compile of the phase update failed ({error!r}); using the eager update")
+            self.loss_fn, self.compiled = phase_loss, False
+            loss = phase_loss(*args, self.widths, self.n_layers)
         if check_finite and not th.isfinite(loss):
             raise NonFiniteLoss(loss.item())
         self.optimizer.zero_grad(set_to_none=True)
