@@ -5,6 +5,7 @@ docs_dir: docs
 nav:
   - Home: index.md
   - SPEQ: speq.md
+  - Adaptive stabilization: adaptive.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
   - Reproducing the paper: results.md

@@ -50,6 +50,8 @@ class Preset:
         ``False`` keeps SB3's ``-dim(A)``
     :param exploration_noise: explore with the deterministic mean plus ``N(0, noise)`` in the
         normalised action space, clipped (``exploration="mean"``), instead of SAC's sampling
+    :param scaled_kwargs: constructor arguments in updates, given at scale 1 and shrunk with
+        ``scale`` like F and N
     """
 
     name: str
@@ -60,6 +62,7 @@ class Preset:
     env_dropout: bool = False
     env_target_entropy: bool = True
     exploration_noise: float | None = None
+    scaled_kwargs: dict[str, int] = field(default_factory=dict)
 
 
 def _droq(utd: int, name: str | None = None) -> Preset:
@@ -88,6 +91,9 @@ PRESETS: dict[str, Preset] = {
                {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
                _REDQ, env_target_entropy=False, exploration_noise=0.1),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
+        Preset("speq_adaptive", "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
+               "speq", env_dropout=True,
+               scaled_kwargs={"stabilization_patience": 10_000, "stabilization_check_freq": 1_000}),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
         Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq",
                {"n_target_critics": 2}, _REDQ),
@@ -133,6 +139,7 @@ def make_model(
         kwargs["stabilization_freq"] = max(int(10_000 * scale), 1)
         kwargs["stabilization_steps"] = max(int(75_000 * scale), 1)
     kwargs.update(spec.kwargs)
+    kwargs.update({k: max(int(v * scale), 1) for k, v in spec.scaled_kwargs.items()})
     if spec.exploration_noise is not None:
         kwargs["exploration"] = "mean"
     if policy_kwargs:
@@ -167,6 +174,8 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     The paper's Table 1 counts updates from the first env step, so the default ``learning_starts``
     is 0 here; pass the real value to predict a run (``model_gradient_count`` of a finished run
     then matches exactly).
+
+    For ``speq_adaptive`` the count is the maximum, every phase running all N updates.
 
     :param preset: a key of :data:`PRESETS`
     :param env_steps: env steps of the run

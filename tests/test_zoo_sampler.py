@@ -70,3 +70,13 @@ def test_keys_given_with_params_are_pinned() -> None:
 def test_a_trial_without_phases_warns() -> None:
     with pytest.warns(UserWarning, match=r"stabilization_freq=500 with learning_starts=5000 runs no stabilization phase"):
         _sample({"n_timesteps": 600, "learning_starts": 5000, "stabilization_freq": 500, "pinned": {"stabilization_freq"}}, 1)
+
+
+def test_patience_and_min_delta_are_searched_for_adaptive_phases() -> None:
+    for params in _sample({"n_timesteps": 300_000, "stabilization_patience": 10_000}, n_trials=5):
+        assert 1_000 <= params["stabilization_patience"] <= 30_000
+        assert 0.0 <= params["stabilization_min_delta"] <= 0.05
+    for params in _sample({"n_timesteps": 300_000}, n_trials=2):  # fixed-N phases: nothing to search
+        assert "stabilization_patience" not in params and "stabilization_min_delta" not in params
+    for params in _sample({"n_timesteps": 300_000, "stabilization_patience": 10_000, "pinned": {"stabilization_patience"}}, 2):
+        assert "stabilization_patience" not in params and "stabilization_min_delta" in params

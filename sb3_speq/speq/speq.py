@@ -21,6 +21,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq import losses
+from sb3_speq.speq.early_stopping import METRICS, EarlyStopping, PhaseValidation
 from sb3_speq.speq.losses import NonFiniteLoss, target_subset, td_target
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.schedule import StabilizationCallback
@@ -114,6 +115,20 @@ class SPEQ(SAC):
         and DroQ's code) or ``"min"`` (SB3 SAC)
     :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
         target critics, resampled every update (``None``: all critics, as in SAC and SPEQ)
+    :param stabilization_patience: adaptive stabilization (not in the paper; ``None``, the default,
+        runs N updates per phase as the paper does): stop a phase once its held-out validation
+        metric has not improved for this many updates; ``stabilization_steps`` (N) stays the
+        maximum. See :mod:`sb3_speq.speq.early_stopping` and docs/adaptive.md
+    :param stabilization_check_freq: updates between two checks of the validation metric
+    :param stabilization_min_steps: no early stop before this many updates of a phase
+    :param stabilization_min_delta: the relative improvement that counts:
+        ``best - value > min_delta * |best|``
+    :param stabilization_metric: ``"td"`` (the online critics' TD error on the validation set
+        against the usual target) or ``"policy"`` (the validation policy loss, as the authors' code)
+    :param stabilization_val_fraction: share of the buffer held out as the phase's validation set
+        (at least 1,280 and at most 20,000 transitions, at most half the buffer)
+    :param stabilization_restore_best: restore the critics and targets of the best check when a
+        phase ends (early or at N)
     :param exploration: how actions are chosen after ``learning_starts``: ``"sample"`` (SAC's
         sampling from the policy, the paper) or ``"mean"`` (the deterministic mean plus
         ``action_noise``, clipped; the SMR reference code's exploration with
@@ -168,6 +183,13 @@ class SPEQ(SAC):
         actor_q_reduction: str = "mean",
         n_target_critics: int | None = None,
         exploration: str = "sample",
+        stabilization_patience: int | None = None,
+        stabilization_check_freq: int = 1_000,
+        stabilization_min_steps: int = 0,
+        stabilization_min_delta: float = 0.0,
+        stabilization_metric: str = "td",
+        stabilization_val_fraction: float = 0.05,
+        stabilization_restore_best: bool = True,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -202,6 +224,26 @@ class SPEQ(SAC):
             raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
         if isinstance(tau, bool) or not isinstance(tau, float | int) or not 0.0 <= tau <= 1.0:
             raise ValueError(f"tau must be a number in [0, 1], got {tau!r}")
+        if stabilization_patience is not None:
+            _check_int("stabilization_patience", stabilization_patience, 1)
+        _check_int("stabilization_check_freq", stabilization_check_freq, 1)
+        _check_int("stabilization_min_steps", stabilization_min_steps, 0)
+        if (
+            isinstance(stabilization_min_delta, bool)
+            or not isinstance(stabilization_min_delta, float | int)
+            or not (stabilization_min_delta >= 0)
+        ):
+            raise ValueError(f"stabilization_min_delta must be a number >= 0, got {stabilization_min_delta!r}")
+        if stabilization_metric not in METRICS:
+            raise ValueError(f"stabilization_metric must be one of {METRICS}, got {stabilization_metric!r}")
+        if (
+            isinstance(stabilization_val_fraction, bool)
+            or not isinstance(stabilization_val_fraction, float | int)
+            or not 0.0 < stabilization_val_fraction <= 0.5
+        ):
+            raise ValueError(f"stabilization_val_fraction must be in (0, 0.5], got {stabilization_val_fraction!r}")
+        if not isinstance(stabilization_restore_best, bool):
+            raise ValueError(f"stabilization_restore_best must be True or False, got {stabilization_restore_best!r}")
         if exploration not in EXPLORATIONS:
             raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
         if isinstance(policy, type) and not issubclass(policy, SPEQPolicy):
@@ -226,6 +268,13 @@ class SPEQ(SAC):
         self.actor_q_reduction = actor_q_reduction
         self.n_target_critics = n_target_critics
         self.exploration = exploration
+        self.stabilization_patience = stabilization_patience
+        self.stabilization_check_freq = stabilization_check_freq
+        self.stabilization_min_steps = stabilization_min_steps
+        self.stabilization_min_delta = float(stabilization_min_delta)
+        self.stabilization_metric = stabilization_metric
+        self.stabilization_val_fraction = float(stabilization_val_fraction)
+        self.stabilization_restore_best = stabilization_restore_best
         #: phases due but not run yet (a callback stopped training at a boundary); saved with the model
         self.pending_stabilization_phases = 0
         # Accounting, saved with the model (the paper's Table 1 counts each network update once)
@@ -295,6 +344,21 @@ class SPEQ(SAC):
         a network). SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M.
         """
         return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
+
+    @property
+    def early_stopping(self) -> EarlyStopping | None:
+        """The phase's early-stopping settings, ``None`` for phases of exactly N updates (the paper)."""
+        if self.stabilization_patience is None:
+            return None
+        return EarlyStopping(
+            patience=self.stabilization_patience,
+            check_freq=self.stabilization_check_freq,
+            min_steps=self.stabilization_min_steps,
+            min_delta=self.stabilization_min_delta,
+            metric=self.stabilization_metric,
+            fraction=self.stabilization_val_fraction,
+            restore_best=self.stabilization_restore_best,
+        )
 
     def current_ent_coef(self) -> th.Tensor:
         """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
@@ -416,12 +480,15 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: the phase's statistics: ``updates``, ``seconds``, ``critic_loss_start`` and
+        :return: the phase's statistics: ``updates`` (made: fewer than ``n_updates`` when the phase
+            stopped early), ``seconds``, ``critic_loss_start`` and
             ``critic_loss_end`` (mean loss over the first and the last 500 updates), ``compiled``
             (1.0 when the update ran compiled, see ``stabilization_compile``), ``q_bias_before`` and
             ``q_bias_after`` (the critics' mean estimate minus the discounted Monte-Carlo return on
             the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`), the same
-            divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``
+            divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``; with early stopping
+            (``stabilization_patience``) also ``val_first``, ``val_best``, ``val_last``,
+            ``val_best_step``, ``val_checks`` and ``stopped_early``
         """
         _check_int("n_updates", n_updates, 0)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
@@ -457,8 +524,12 @@ class SPEQ(SAC):
         losses = th.empty(block_size, device=self.device)
         first_loss = last_loss = float("nan")
         fast: FastStabilization | None = None
+        validation: PhaseValidation | None = None
+        settings = self.early_stopping
+        positions: np.ndarray | None = None
         pbar = None
         done = i = 0
+        next_check = n_updates
         try:
             # everything the phase sets up is inside the try: a failure anywhere (a missing progress
             # bar package, Ctrl-C, a bad loss) leaves every parameter in its own storage
@@ -472,14 +543,18 @@ class SPEQ(SAC):
                 pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
             if impl == "fast":
                 fast = FastStabilization(self, compile=compiled)
-            done = 0
+            if settings is not None:
+                validation = PhaseValidation(self, settings)
+                positions = validation.train_positions  # the validation set is held out of every batch
+                validation.check(0)
+                next_check = min(settings.check_freq, n_updates)
             while done < n_updates:
-                block = min(block_size, n_updates - done)
+                block = min(block_size, n_updates - done, next_check - done)
                 for i in range(block):
                     if fast is not None:
-                        losses[i] = fast.update(fast.sample_indices(), check_finite)
+                        losses[i] = fast.update(fast.sample_indices(positions), check_finite)
                     else:
-                        losses[i] = reference_update(self, check_finite, self.stabilization_updates)
+                        losses[i] = reference_update(self, check_finite, self.stabilization_updates, positions)
                     # counted as each update is applied, so an interrupted phase counts what it did
                     if counts_critic:
                         self.critic_updates_stabilization += 1
@@ -498,6 +573,12 @@ class SPEQ(SAC):
                 done += block
                 if pbar is not None:
                     pbar.update(block)
+                if validation is not None and done == next_check:
+                    next_check = min(next_check + validation.settings.check_freq, n_updates)
+                    if validation.check(done):
+                        break
+            if validation is not None:
+                validation.finish(done)
         except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
             raise NonFiniteLossError(
                 f"critic loss is {error.value} in stabilization phase {phase} at update {done + i + 1} of {n_updates}; "
@@ -516,7 +597,7 @@ class SPEQ(SAC):
         self.n_stabilization_phases = phase
         bias_after = q_bias(self)
         stats = {
-            "updates": float(n_updates),
+            "updates": float(done),
             "seconds": seconds,
             "critic_loss_start": first_loss,
             "critic_loss_end": last_loss,
@@ -527,22 +608,36 @@ class SPEQ(SAC):
             "normalized_q_bias_after": bias_after["normalized_bias"],
             "mc_return": bias_after["mc_return"],
         }
-        self.logger.record("speq/phase_updates", n_updates)
+        if validation is not None:
+            stats.update(validation.summary())
+        self.logger.record("speq/phase_updates", done)
         self.logger.record("speq/phase_seconds", seconds)
-        self.logger.record("speq/phase_updates_per_second", n_updates / seconds if seconds > 0 else 0.0)
+        self.logger.record("speq/phase_updates_per_second", done / seconds if seconds > 0 else 0.0)
         self.logger.record("speq/phase_critic_loss_start", first_loss)
         self.logger.record("speq/phase_critic_loss_end", last_loss)
         self.logger.record("speq/phase_compiled", int(compiled))
         for key in ("q_bias_before", "q_bias_after", "normalized_q_bias_before", "normalized_q_bias_after", "mc_return"):
             self.logger.record(f"speq/phase_{key}", stats[key])
+        if validation is not None:
+            for key in ("val_first", "val_best", "val_last", "val_best_step", "stopped_early"):
+                self.logger.record(f"speq/phase_{key}", stats[key])
         self._record_counters()
         if self.verbose >= 1:
             print(
-                f"SPEQ stabilization phase {phase}: {n_updates} critic updates in {seconds:.1f} s "
+                f"SPEQ stabilization phase {phase}: {done} critic updates in {seconds:.1f} s "
                 f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g}, "
                 f"Q-bias {bias_before['bias']:.4g} -> {bias_after['bias']:.4g}" + (", compiled)" if compiled else ")"),
                 file=sys.stdout,
             )
+            if validation is not None:
+                summary = validation.summary()
+                print(
+                    f"  validation {self.stabilization_metric}: {summary['val_first']:.4g} -> best {summary['val_best']:.4g} "
+                    f"at update {int(summary['val_best_step'])} -> {summary['val_last']:.4g}; "
+                    + (f"stopped early after {done} of {n_updates}" if summary["stopped_early"] else f"ran all {done}")
+                    + (", best critics restored" if self.stabilization_restore_best else ""),
+                    file=sys.stdout,
+                )
         return stats
 
     # ------------------------------------------------------------------------------------ learning

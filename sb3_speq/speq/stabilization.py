@@ -47,7 +47,9 @@ if TYPE_CHECKING:
 _CHUNK = 65_536
 
 
-def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "critic") -> th.Tensor:
+def reference_update(
+    model: SPEQ, check_finite: bool = True, updates: str = "critic", positions: np.ndarray | None = None
+) -> th.Tensor:
     """
     One stabilization update written plainly: SB3's ``replay_buffer.sample``, the model's online
     SAC critic update, ``polyak_update``.
@@ -56,9 +58,17 @@ def reference_update(model: SPEQ, check_finite: bool = True, updates: str = "cri
     :param check_finite: raise :class:`NonFiniteLoss` instead of stepping on a non-finite loss
     :param updates: ``"critic"`` (the paper); the ablations ``"critic_actor"`` and ``"actor"``
         also (or only) update the policy and the entropy coefficient
+    :param positions: buffer positions to draw the batch from (``None``: the whole buffer, as
+        ``replay_buffer.sample``; early stopping passes the complement of its validation set)
     :return: the critic loss (detached; 0 for ``"actor"``, which does not update the critics)
     """
-    replay_data = model.replay_buffer.sample(model.batch_size, env=model._vec_normalize_env)  # type: ignore[union-attr]
+    buffer = model.replay_buffer
+    assert buffer is not None
+    if positions is None:
+        replay_data = buffer.sample(model.batch_size, env=model._vec_normalize_env)
+    else:
+        batch_inds = positions[np.random.randint(0, len(positions), size=model.batch_size)]
+        replay_data = buffer._get_samples(batch_inds, env=model._vec_normalize_env)
     loss = float("nan")
     if updates in ("critic", "critic_actor"):
         loss = model._critic_update(replay_data, check_finite)
@@ -202,6 +212,7 @@ class FastStabilization:
             self.loss_fn = compiled_phase_loss(self.device) or phase_loss
         #: whether the loss runs compiled (False after a failed compilation)
         self.compiled = self.loss_fn is not phase_loss
+        self._positions: tuple[np.ndarray, th.Tensor] | None = None
 
     def close(self) -> None:
         """End of the phase: nothing is left attached to the modules (call once, also after an error)."""
@@ -261,14 +272,25 @@ class FastStabilization:
         widths = (features.shape[1], action_dim, 1, 1, next_features.shape[1], action_dim, action_dim, 1)
         return th.cat(columns) if len(columns) > 1 else columns[0], widths
 
-    def sample_indices(self) -> th.Tensor:
+    def sample_indices(self, positions: np.ndarray | None = None) -> th.Tensor:
         """
-        Row indices of one uniform mini-batch.
+        Row indices of one uniform mini-batch, over the whole buffer or over the buffer
+        ``positions`` given (every env's transition at each).
 
         On CPU they are drawn from numpy's global generator exactly as SB3's ``ReplayBuffer.sample``
         draws them (transition, then env), so the fast and the reference path see the same batches
         for the same seed; on GPU they are drawn on the device to keep the loop free of copies.
         """
+        if positions is not None:
+            if self._positions is None or self._positions[0] is not positions:
+                self._positions = (positions, th.as_tensor(positions, device=self.device))
+            if self.device.type == "cpu":
+                batch_inds = positions[np.random.randint(0, len(positions), size=self.batch_size)]
+                env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,)) if self.n_envs > 1 else 0
+                return th.from_numpy(batch_inds * self.n_envs + env_inds)
+            allowed = self._positions[1]
+            picks = allowed[th.randint(0, len(positions), (self.batch_size,), device=self.device)]
+            return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
         if self.device.type == "cpu":
             batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
             if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream

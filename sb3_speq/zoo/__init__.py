@@ -87,6 +87,7 @@ def _keep_policy_kwargs(objective: Any) -> Any:
                 "n_timesteps": int(self.n_timesteps),
                 "learning_starts": int(self._hyperparams.get("learning_starts", 5_000)),
                 "stabilization_freq": self._hyperparams.get("stabilization_freq"),
+                "stabilization_patience": self._hyperparams.get("stabilization_patience"),
                 "pinned": pinned,
             }
         )

@@ -21,6 +21,10 @@ STABILIZATION_STEPS_RANGE = (1_000, 150_000)
 DROPOUT_RATE_RANGE = (1e-4, 0.2)
 LEARNING_RATE_RANGE = (1e-4, 1e-3)
 BATCH_SIZES = (64, 128, 256, 512)
+#: early stopping (searched when the configuration sets ``stabilization_patience``): patience in
+#: updates, scaled with the budget like N, and the relative improvement that counts
+PATIENCE_RANGE = (1_000, 30_000)
+MIN_DELTA_RANGE = (0.0, 0.05)
 
 
 def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:
@@ -48,8 +52,10 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     """
     Sample SPEQ hyperparameters (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature).
 
-    A key given with ``-params`` on the command line is pinned: it is not sampled, so the trial
-    keeps the given value (RL Zoo would otherwise overwrite it with the sampled one).
+    With ``stabilization_patience`` in the configuration (adaptive phases), the patience and
+    ``stabilization_min_delta`` are searched too. A key given with ``-params`` on the command line
+    is pinned: it is not sampled, so the trial keeps the given value (RL Zoo would otherwise
+    overwrite it with the sampled one).
 
     :param trial: the Optuna trial
     :param n_actions: action dimension (unused)
@@ -72,6 +78,13 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
         params["learning_rate"] = trial.suggest_float("learning_rate", *LEARNING_RATE_RANGE, log=True)
     if "batch_size" not in pinned:
         params["batch_size"] = trial.suggest_categorical("batch_size", BATCH_SIZES)
+    if experiment.get("stabilization_patience") is not None:  # adaptive phases: tune when they stop
+        scale = steps_range[1] / STABILIZATION_STEPS_RANGE[1]
+        if "stabilization_patience" not in pinned:
+            low, high = (max(int(v * scale), 1) for v in PATIENCE_RANGE)
+            params["stabilization_patience"] = trial.suggest_int("stabilization_patience", low, high, log=True)
+        if "stabilization_min_delta" not in pinned:
+            params["stabilization_min_delta"] = trial.suggest_float("stabilization_min_delta", *MIN_DELTA_RANGE)
     hyperparams = convert_speq_params(params)
     if "stabilization_freq" in hyperparams:
         hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)

@@ -1,0 +1,229 @@
+"""
+Adaptive stabilization: a phase that stops when its held-out TD error stops improving.
+
+The paper fixes N for every phase and names "deciding automatically when and for how long to
+stabilize" as future work; the authors' follow-up code (``CarloRomeo427/ASPEQ``) stops a phase on a
+validation signal. This module does that with a sign-safe improvement test, a deterministic metric
+and an option to restore the best critics:
+
+- **Validation set.** Drawn fresh at the start of each phase, uniformly without replacement from the
+  buffer's filled positions (every env's transition at a drawn position), ``fraction`` of them
+  between a floor and a cap. The phase's training batches never contain it; it stays in the buffer,
+  so online training afterwards sees every transition.
+- **Metric.** With dropout off (eval mode) in the online and target critics, and the next actions
+  (for ``"td"``) or the policy's actions (for ``"policy"``) drawn once per phase from the frozen
+  policy, so that two checks differ only because the critics changed:
+  ``"td"`` is the critic loss (:func:`~sb3_speq.speq.losses.critic_loss`) against the usual soft
+  TD target; ``"policy"`` is the actor loss ``alpha log pi(a|s) - mean_i Q_i(s, a)`` the authors use.
+- **Stopping.** Checked every ``check_freq`` updates once ``min_steps`` are done: an improvement is
+  ``best - value > min_delta * |best|`` (safe for negative values, unlike ``value < 0.999 best``);
+  the phase stops after ``patience`` updates without one, or at N.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.utils import obs_as_tensor
+
+from sb3_speq.speq import losses
+
+if TYPE_CHECKING:
+    from sb3_speq.speq.speq import SPEQ
+
+METRICS = ("td", "policy")
+#: the validation set holds at least this many transitions (5 batches of 256, as the authors' code)
+VALIDATION_MIN = 1_280
+#: and at most this many, which keeps a check cheap next to the updates between two checks
+VALIDATION_MAX = 20_000
+#: transitions per forward pass of a check
+_CHUNK = 8_192
+
+
+@dataclass
+class EarlyStopping:
+    """
+    When to stop a phase early; the settings of :class:`~sb3_speq.SPEQ` named
+    ``stabilization_*`` (see there).
+
+    :param patience: stop after this many updates without improvement
+    :param check_freq: updates between two checks of the validation metric (the paper's N stays
+        the maximum)
+    :param min_steps: no stop before this many updates
+    :param min_delta: relative improvement that counts: ``best - value > min_delta * |best|``
+    :param metric: ``"td"`` or ``"policy"``
+    :param fraction: share of the buffer held out for validation
+    :param restore_best: restore the critics and targets of the best check when the phase ends
+    """
+
+    patience: int
+    check_freq: int = 1_000
+    min_steps: int = 0
+    min_delta: float = 0.0
+    metric: str = "td"
+    fraction: float = 0.05
+    restore_best: bool = True
+
+
+@dataclass
+class PhaseValidation:
+    """
+    One phase's validation: the held-out positions, what the metric needs of them (drawn once),
+    and the curve so far.
+
+    :param model: the SPEQ model at the start of the phase
+    :param settings: the early-stopping settings
+    :param rng: where the positions are drawn from (numpy's global generator by default)
+    """
+
+    model: SPEQ
+    settings: EarlyStopping
+    positions: np.ndarray = field(init=False)
+    curve: list[tuple[int, float]] = field(default_factory=list)
+    best: float = math.inf
+    best_step: int = 0
+    stop_reason: str = "max_updates"
+    _best_state: list[th.Tensor] | None = None
+
+    def __post_init__(self) -> None:
+        buffer = self.model.replay_buffer
+        if not isinstance(buffer, ReplayBuffer | DictReplayBuffer) or type(buffer).__name__ == "HerReplayBuffer":
+            raise ValueError(
+                f"stabilization_patience: early stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out "
+                f"a validation set, got {type(buffer).__name__}"
+            )
+        filled = buffer.buffer_size if buffer.full else buffer.pos
+        size = min(max(int(self.settings.fraction * filled), VALIDATION_MIN), VALIDATION_MAX, filled // 2)
+        if size < 1:
+            raise RuntimeError(f"early stopping needs at least 2 filled buffer positions, got {filled}")
+        self.positions = np.sort(np.random.choice(filled, size=size, replace=False))
+        #: positions the phase may train on: the complement of the validation set
+        self.train_positions = np.setdiff1d(np.arange(filled), self.positions, assume_unique=True)
+        self._data = self._gather(buffer)
+
+    @th.no_grad()
+    def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
+        model, n_envs = self.model, buffer.n_envs
+        pos = np.repeat(self.positions, n_envs)
+        env = np.tile(np.arange(n_envs), len(self.positions))
+        vec_normalize = model._vec_normalize_env
+
+        def take(array: np.ndarray | dict[str, np.ndarray], normalize: bool = False) -> np.ndarray | dict[str, np.ndarray]:
+            if isinstance(array, dict):
+                out: np.ndarray | dict[str, np.ndarray] = {k: v[pos, env] for k, v in array.items()}
+            else:
+                out = array[pos, env]
+            return vec_normalize.normalize_obs(out) if normalize and vec_normalize is not None else out  # type: ignore[arg-type]
+
+        rewards = buffer.rewards[pos, env].reshape(-1, 1)
+        if vec_normalize is not None:
+            rewards = vec_normalize.normalize_reward(rewards)
+        discounts = model.gamma * (1.0 - buffer.dones[pos, env] * (1.0 - buffer.timeouts[pos, env]))
+        obs_all = take(buffer.observations, True)
+        if getattr(buffer, "optimize_memory_usage", False):  # the next observation is the next position's
+            next_all = buffer.observations[(pos + 1) % buffer.buffer_size, env]  # type: ignore[call-overload,index]
+            if vec_normalize is not None:
+                next_all = vec_normalize.normalize_obs(next_all)
+        else:
+            next_all = take(buffer.next_observations, True)
+        chunks = []
+        for start in range(0, len(pos), _CHUNK):
+            part = slice(start, start + _CHUNK)
+
+            def cut(array: np.ndarray | dict[str, np.ndarray], part: slice = part) -> th.Tensor | dict[str, th.Tensor]:
+                return obs_as_tensor(array[part] if isinstance(array, np.ndarray) else {k: v[part] for k, v in array.items()},
+                                     model.device)  # fmt: skip
+
+            obs, next_obs = cut(obs_all), cut(next_all)
+            # drawn once per phase: the actor is frozen, so every check sees the same actions
+            next_actions, next_log_prob = model.actor.action_log_prob(next_obs)
+            actions, log_prob = model.actor.action_log_prob(obs)
+            chunks.append(
+                {
+                    "obs": obs,
+                    "next_obs": next_obs,
+                    "buffer_actions": th.as_tensor(buffer.actions[pos[part], env[part]], device=model.device).float(),
+                    "rewards": th.as_tensor(rewards[part], device=model.device).float(),
+                    "discounts": th.as_tensor(discounts[part], device=model.device).float().reshape(-1, 1),
+                    "next_actions": next_actions,
+                    "next_log_prob": next_log_prob.reshape(-1, 1),
+                    "actions": actions,
+                    "log_prob": log_prob.reshape(-1, 1),
+                }
+            )
+        return chunks
+
+    @th.no_grad()
+    def metric(self) -> float:
+        """The validation metric now, with dropout off in every critic (modes are restored)."""
+        model = self.model
+        critic, target = model.critic, model.critic_target
+        modes = critic.training, target.training
+        critic.set_training_mode(False)
+        target.set_training_mode(False)
+        ent_coef = model.current_ent_coef()
+        total, count = 0.0, 0
+        try:
+            for chunk in self._data:
+                n = chunk["rewards"].shape[0]  # type: ignore[union-attr]
+                if self.settings.metric == "td":
+                    next_q = th.stack(target(chunk["next_obs"], chunk["next_actions"]))
+                    target_q = losses.td_target(chunk["rewards"], chunk["discounts"], next_q,  # type: ignore[arg-type]
+                                                chunk["next_log_prob"], ent_coef, None)  # type: ignore[arg-type]  # fmt: skip
+                    value = losses.critic_loss(th.stack(critic(chunk["obs"], chunk["buffer_actions"])), target_q)
+                else:
+                    q = th.stack(critic(chunk["obs"], chunk["actions"])).mean(dim=0)
+                    value = (ent_coef * chunk["log_prob"] - q).mean()  # type: ignore[operator]
+                total += float(value) * n
+                count += n
+        finally:
+            critic.set_training_mode(modes[0])
+            target.set_training_mode(modes[1])
+        return total / count
+
+    def check(self, step: int) -> bool:
+        """
+        Record the metric after ``step`` updates; return whether the phase should stop.
+
+        :param step: updates made so far in the phase
+        """
+        value = self.metric()
+        self.curve.append((step, value))
+        s = self.settings
+        if not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best):
+            self.best, self.best_step = value, step
+            if s.restore_best:
+                self._best_state = [p.detach().clone() for p in self._params()]
+        if step >= s.min_steps and step - self.best_step >= s.patience:
+            self.stop_reason = "plateau"
+            return True
+        return False
+
+    def _params(self) -> list[th.Tensor]:
+        return [*self.model.critic.parameters(), *self.model.critic_target.parameters()]
+
+    @th.no_grad()
+    def finish(self, step: int) -> None:
+        """End of the phase: restore the best critics and targets if asked (and if not the last)."""
+        if self._best_state is not None and self.best_step != step:
+            for param, saved in zip(self._params(), self._best_state):
+                param.copy_(saved)
+        self._best_state = None
+
+    def summary(self) -> dict[str, float]:
+        """``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``."""
+        values = [v for _, v in self.curve]
+        nan = math.nan
+        return {
+            "val_first": values[0] if values else nan,
+            "val_best": self.best if values else nan,
+            "val_last": values[-1] if values else nan,
+            "val_best_step": float(self.best_step) if values else nan,
+            "val_checks": float(len(values)),
+            "stopped_early": float(self.stop_reason == "plateau"),
+        }

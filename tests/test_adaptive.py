@@ -1,0 +1,186 @@
+"""Adaptive stabilization: phases that stop when the held-out validation metric stops improving."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_speq import SPEQ
+from sb3_speq.speq import early_stopping, stabilization
+from sb3_speq.speq.early_stopping import PhaseValidation
+from tests.conftest import tiny_kwargs
+
+
+def adaptive(**overrides: object) -> SPEQ:
+    settings = {"stabilization_freq": 0, "stabilization_patience": 300, "stabilization_check_freq": 100, **overrides}
+    kwargs = tiny_kwargs(**settings)
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **kwargs)
+    model.learn(400)
+    return model
+
+
+def scripted(monkeypatch: pytest.MonkeyPatch, values: list[float]) -> list[int]:
+    """The metric returns ``values`` in order, one per check; returns the steps it was checked at."""
+    steps: list[int] = []
+    sequence: Iterator[float] = iter(values)
+    check = PhaseValidation.check
+
+    def metric(self: PhaseValidation) -> float:
+        return next(sequence)
+
+    def recording_check(self: PhaseValidation, step: int) -> bool:
+        steps.append(step)
+        return check(self, step)
+
+    monkeypatch.setattr(PhaseValidation, "metric", metric)
+    monkeypatch.setattr(PhaseValidation, "check", recording_check)
+    return steps
+
+
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_validation_set_is_held_out_of_every_training_batch(impl: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = adaptive(stabilization_impl=impl, stabilization_val_fraction=0.5)
+    drawn: list[np.ndarray] = []
+    if impl == "fast":
+        original = stabilization.FastStabilization.sample_indices
+
+        def sample(self, positions=None):  # type: ignore[no-untyped-def]
+            rows = original(self, positions)
+            drawn.append(rows.numpy() // self.n_envs)
+            return rows
+
+        monkeypatch.setattr(stabilization.FastStabilization, "sample_indices", sample)
+    else:
+        buffer = model.replay_buffer
+        original_get = buffer._get_samples
+
+        def get_samples(batch_inds, env=None):  # type: ignore[no-untyped-def]
+            drawn.append(np.asarray(batch_inds))
+            return original_get(batch_inds, env)
+
+        monkeypatch.setattr(buffer, "_get_samples", get_samples)
+    held_out: list[np.ndarray] = []
+    init = PhaseValidation.__post_init__
+
+    def keep(self: PhaseValidation) -> None:
+        init(self)
+        held_out.append(self.positions)
+
+    monkeypatch.setattr(PhaseValidation, "__post_init__", keep)
+    buffer_before = model.replay_buffer.size()
+    model.stabilize(200)
+    assert len(held_out) == 1 and len(held_out[0]) == 200  # half of the 400 positions (the floor is capped by it)
+    trained = np.concatenate(drawn)
+    assert len(trained) == 200 * model.batch_size
+    assert not np.isin(trained, held_out[0]).any()
+    assert model.replay_buffer.size() == buffer_before  # held out of the phase, not removed from the buffer
+
+
+def test_metric_is_deterministic_between_checks() -> None:
+    for metric in ("td", "policy"):
+        model = adaptive(
+            stabilization_metric=metric,
+            stabilization_restore_best=False,
+            policy_kwargs={"net_arch": [32], "dropout_rate": 0.3},
+        )
+        model.policy.set_training_mode(True)  # as in a phase: dropout on, yet the metric runs without it
+        validation = PhaseValidation(model, model.early_stopping)
+        first = validation.metric()
+        assert validation.metric() == first
+        assert model.critic.training  # modes restored
+        model.stabilize(10)
+        assert validation.metric() != first  # the critics changed, so the metric did
+
+
+def test_a_plateau_stops_the_phase_at_the_expected_update(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = adaptive()
+    before = model.critic_updates_stabilization
+    # checks at 0, 100, 200, ...: best at 300, no improvement after it, patience 300: stop at 600
+    steps = scripted(monkeypatch, [10.0, 9.0, 8.0, 7.0, 7.0, 7.5, 7.0, 6.0, 5.0])
+    stats = model.stabilize(2_000)
+    assert steps == [0, 100, 200, 300, 400, 500, 600]
+    assert stats["updates"] == 600 and stats["stopped_early"] == 1.0
+    assert (stats["val_first"], stats["val_best"], stats["val_last"], stats["val_best_step"]) == (10.0, 7.0, 7.0, 300)
+    assert model.critic_updates_stabilization == before + 600
+    assert model.n_stabilization_phases == 1
+
+
+def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = adaptive(stabilization_min_delta=0.01)
+    scripted(monkeypatch, [100.0 * 0.9**k for k in range(30)])
+    stats = model.stabilize(1_050)
+    assert stats["updates"] == 1_050 and stats["stopped_early"] == 0.0
+    assert stats["val_checks"] == 12  # 0, 100, ..., 1000 and the last one at 1050
+
+
+def test_improvement_is_sign_safe(monkeypatch: pytest.MonkeyPatch) -> None:
+    # policy losses are negative: -100 -> -99.95 is worse, though below 0.999 * best; -100 -> -101 is better
+    model = adaptive(stabilization_min_delta=1e-3, stabilization_metric="policy")
+    scripted(monkeypatch, [-100.0, -99.95, -99.95, -99.95, -99.95])
+    assert model.stabilize(2_000)["updates"] == 300
+    model2 = adaptive(stabilization_min_delta=1e-3, stabilization_metric="policy")
+    scripted(monkeypatch, [-100.0, -101.0, -102.0, -103.0, -104.0, -105.0])
+    assert model2.stabilize(500)["stopped_early"] == 0.0
+
+
+def test_restoring_the_best_critics_restores_them_exactly(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = adaptive()
+    snapshots: dict[int, list[th.Tensor]] = {}
+    check = PhaseValidation.check
+
+    def recording_check(self: PhaseValidation, step: int) -> bool:
+        snapshots[step] = [p.detach().clone() for p in self._params()]
+        return check(self, step)
+
+    values = iter([5.0, 4.0, 3.0, 3.5, 3.6, 3.7, 3.8])
+    monkeypatch.setattr(PhaseValidation, "metric", lambda self: next(values))
+    monkeypatch.setattr(PhaseValidation, "check", recording_check)
+    stats = model.stabilize(2_000)
+    assert stats["updates"] == 500 and stats["val_best_step"] == 200
+    now = [*model.critic.parameters(), *model.critic_target.parameters()]
+    assert all(th.equal(a, b) for a, b in zip(snapshots[200], now))
+    assert not all(th.equal(a, b) for a, b in zip(snapshots[500], now))
+
+
+def test_early_stopping_on_the_compiled_path() -> None:
+    model = adaptive(stabilization_compile=True, stabilization_patience=200)
+    stats = model.stabilize(3_000)
+    assert stats["compiled"] == 1.0
+    assert stats["updates"] <= 3_000 and stats["val_checks"] >= 3
+    assert np.isfinite(stats["val_best"]) and stats["val_best"] <= stats["val_first"]
+
+
+def test_settings_survive_save_and_load(tmp_path: Path) -> None:
+    model = adaptive(stabilization_min_delta=0.02, stabilization_metric="policy", stabilization_restore_best=False)
+    model.save(tmp_path / "adaptive")
+    loaded = SPEQ.load(tmp_path / "adaptive")
+    assert loaded.early_stopping == model.early_stopping
+    assert loaded.early_stopping is not None and loaded.early_stopping.metric == "policy"
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"stabilization_patience": 0}, r"stabilization_patience must be an integer >= 1, got 0"),
+        ({"stabilization_check_freq": 0}, r"stabilization_check_freq must be an integer >= 1, got 0"),
+        ({"stabilization_min_steps": -1}, r"stabilization_min_steps must be an integer >= 0, got -1"),
+        ({"stabilization_min_delta": -0.1}, r"stabilization_min_delta must be a number >= 0, got -0.1"),
+        ({"stabilization_metric": "loss"}, r"stabilization_metric must be one of \('td', 'policy'\), got 'loss'"),
+        ({"stabilization_val_fraction": 0.0}, r"stabilization_val_fraction must be in \(0, 0.5\], got 0.0"),
+        ({"stabilization_restore_best": 1}, r"stabilization_restore_best must be True or False, got 1"),
+    ],
+)
+def test_bad_settings(overrides: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(**overrides))
+
+
+def test_validation_floor_and_cap() -> None:
+    assert early_stopping.VALIDATION_MIN == 1_280 and early_stopping.VALIDATION_MAX == 20_000
+    model = adaptive()
+    validation = PhaseValidation(model, model.early_stopping)
+    assert len(validation.positions) == 200  # the floor, capped at half of the 400 filled positions
