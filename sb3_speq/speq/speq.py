@@ -482,7 +482,8 @@ class SPEQ(SAC):
         :param progress_bar: show a progress bar over the updates
         :return: the phase's statistics: ``updates`` (made: fewer than ``n_updates`` when the phase
             stopped early), ``seconds``, ``critic_loss_start`` and
-            ``critic_loss_end`` (mean loss over the first and the last 500 updates), ``compiled``
+            ``critic_loss_end`` (mean loss over the first and the last block of updates: 500, or
+            ``stabilization_check_freq`` if smaller), ``compiled``
             (1.0 when the update ran compiled, see ``stabilization_compile``), ``q_bias_before`` and
             ``q_bias_after`` (the critics' mean estimate minus the discounted Monte-Carlo return on
             the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`), the same
@@ -531,8 +532,8 @@ class SPEQ(SAC):
         done = i = 0
         next_check = n_updates
         try:
-            # everything the phase sets up is inside the try: a failure anywhere (a missing progress
-            # bar package, Ctrl-C, a bad loss) leaves every parameter in its own storage
+            # everything the phase sets up is inside the try: after a failure anywhere (a missing
+            # progress bar package, Ctrl-C, a bad loss) the modes and gradients are reset as after a phase
             self.policy.set_training_mode(True)
             self.critic_target.set_training_mode(self.policy.target_dropout)
             if self.stabilization_updates == "critic":
