@@ -4,11 +4,14 @@ evaluation return and minimises the gradient steps (or the wall time) spent, the
 front of (F, N) choices.
 
     python examples/tune_speq.py --env Pendulum-v1 --steps 3000 --trials 20
+    python examples/tune_speq.py --env Pendulum-v1 --steps 3000 --trials 12 --early-stopping both
     python examples/tune_speq.py --env Hopper-v5 --steps 100000 --trials 40 --cost seconds \\
         --storage speq-hopper.log --study-name speq-hopper   # run it in several shells to share the study
 
 Several processes (or machines, with an SQL --storage URL) given the same --storage and --study-name
-fill one study.
+fill one study. ``--early-stopping on`` also searches the patience and ``min_delta`` of adaptive
+phases (``stabilization_patience``, N becomes the maximum); ``both`` runs a fixed-N study and an
+early-stopping study with the same seeds and draws both Pareto fronts in one figure.
 """
 
 from __future__ import annotations
@@ -44,17 +47,27 @@ def main() -> None:
     parser.add_argument("--storage", default=None, help="journal .log file or database URL")
     parser.add_argument("--study-name", default=None)
     parser.add_argument("--plot", default="pareto_front.png")
+    parser.add_argument("--early-stopping", choices=["off", "on", "both"], default="off")
     args = parser.parse_args()
 
-    def objective(trial: optuna.Trial) -> tuple[float, float]:
+    def objective(trial: optuna.Trial, adaptive: bool) -> tuple[float, float]:
+        n_max = trial.suggest_int("stabilization_steps", *args.steps_range, log=True)
+        early: dict = {}
+        if adaptive:
+            early = {
+                "stabilization_patience": trial.suggest_int("stabilization_patience", max(n_max // 20, 1), n_max, log=True),
+                "stabilization_min_delta": trial.suggest_float("stabilization_min_delta", 0.0, 0.05),
+                "stabilization_check_freq": max(n_max // 20, 1),
+            }
         model = SPEQ(
             "MlpPolicy",
             args.env,
             learning_starts=args.learning_starts,
             stabilization_freq=trial.suggest_int("stabilization_freq", *args.freq_range, log=True),
-            stabilization_steps=trial.suggest_int("stabilization_steps", *args.steps_range, log=True),
+            stabilization_steps=n_max,
             policy_kwargs={"net_arch": [64, 64]},
             seed=trial.number,
+            **early,
         )
         start = time.perf_counter()
         model.learn(args.steps)
@@ -65,39 +78,47 @@ def main() -> None:
         cost = float(model.total_gradient_steps) if args.cost == "gradient_steps" else seconds
         return float(mean_return), cost
 
-    study = optuna.create_study(
-        directions=["maximize", "minimize"],
-        storage=make_storage(args.storage),
-        study_name=args.study_name,
-        load_if_exists=args.study_name is not None,
-    )
-    study.optimize(objective, n_trials=args.trials)
-
-    print(f"Pareto front (return up, {args.cost} down):")
-    for trial in sorted(study.best_trials, key=lambda t: t.values[1]):
-        print(
-            f"  F={trial.params['stabilization_freq']:>6} N={trial.params['stabilization_steps']:>6} "
-            f"return={trial.values[0]:8.1f} {args.cost}={trial.values[1]:.0f}"
+    modes = {"off": [False], "on": [True], "both": [False, True]}[args.early_stopping]
+    studies = {}
+    for adaptive in modes:
+        name = None if args.study_name is None else args.study_name + ("-early-stopping" if adaptive else "")
+        study = optuna.create_study(
+            directions=["maximize", "minimize"],
+            storage=make_storage(args.storage),
+            study_name=name,
+            load_if_exists=name is not None,
         )
+        study.optimize(lambda trial, adaptive=adaptive: objective(trial, adaptive), n_trials=args.trials)
+        studies["early stopping" if adaptive else "fixed N"] = study
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
-    ax.scatter([t.values[1] for t in done], [t.values[0] for t in done], c="lightgray", label="trials")
-    front = sorted(study.best_trials, key=lambda t: t.values[1])
-    ax.plot([t.values[1] for t in front], [t.values[0] for t in front], "o-", color="tab:red", label="Pareto front")
-    for t in front:
-        ax.annotate(
-            f"F={t.params['stabilization_freq']}\nN={t.params['stabilization_steps']}", (t.values[1], t.values[0]), fontsize=7
-        )
-    ax.set_xlabel(args.cost.replace("_", " "))
-    ax.set_ylabel("mean return")
-    ax.set_title(f"SPEQ on {args.env}: return against compute")
-    ax.legend()
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for index, (label, study) in enumerate(studies.items()):
+        print(f"Pareto front, {label} (return up, {args.cost} down):")
+        front = sorted(study.best_trials, key=lambda t: t.values[1])
+        for trial in front:
+            extra = f" patience={trial.params['stabilization_patience']}" if "stabilization_patience" in trial.params else ""
+            print(
+                f"  F={trial.params['stabilization_freq']:>6} N={trial.params['stabilization_steps']:>6}{extra} "
+                f"return={trial.values[0]:8.1f} {args.cost}={trial.values[1]:.0f}"
+            )
+        done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+        color = f"C{3 if index == 0 else 0}"
+        ax.scatter([t.values[1] for t in done], [t.values[0] for t in done], c=color, alpha=0.25, s=14)
+        ax.plot([t.values[1] for t in front], [t.values[0] for t in front], "o-", color=color, label=f"Pareto front, {label}")
+        for t in front:
+            ax.annotate(f"F={t.params['stabilization_freq']}\nN={t.params['stabilization_steps']}", (t.values[1], t.values[0]),
+                        fontsize=6, color=color)  # fmt: skip
+    ax.set_xlabel(
+        args.cost.replace("_", " ") + (" (each network update counted once)" if args.cost == "gradient_steps" else "")
+    )
+    ax.set_ylabel(f"mean return ({args.eval_episodes} episodes)")
+    ax.set_title(f"SPEQ on {args.env}, {args.steps:,} env steps: return against compute ({args.trials} trials each)")
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(args.plot, dpi=120)
     print(f"plot written to {Path(args.plot).resolve()}")

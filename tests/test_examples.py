@@ -58,7 +58,7 @@ def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
             str(ROOT / "examples" / "tune_speq.py"),
             "--steps", "300", "--trials", "2", "--learning-starts", "100",
             "--freq-range", "100", "200", "--steps-range", "10", "30", "--eval-episodes", "1",
-            "--plot", str(tmp_path / "front.png"),
+            "--plot", str(tmp_path / "front.png"), "--early-stopping", "both",
         ],
         capture_output=True,
         text=True,
@@ -66,5 +66,6 @@ def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
         check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "Pareto front" in result.stdout
+    assert "Pareto front, fixed N" in result.stdout and "Pareto front, early stopping" in result.stdout
+    assert "patience=" in result.stdout
     assert (tmp_path / "front.png").stat().st_size > 0
