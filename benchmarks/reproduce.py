@@ -359,16 +359,26 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
     for path in phase_files:
         with path.open() as f:
             phase_rows = [{k: float(v) if k != "phase" else int(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        system, env, seed = path.stem.split("__")[:3]
+        run = sorted((r for r in rows if (r["system"], r["env"], str(r["seed"])) == (system, env, seed)),
+                     key=lambda r: (r["env_steps"], r["gradient_steps"]))  # fmt: skip
+        for p in phase_rows:  # the actor is frozen in a phase: its effect shows in the evaluation after
+            later = [r for r in run if r["env_steps"] > p["env_steps"]]
+            p["return_next"] = later[0]["mean_return"] if later else float("nan")
+            p["next_steps"] = later[0]["env_steps"] - p["env_steps"] if later else float("nan")
         if phase_rows:
-            by_env.setdefault(path.stem.split("__")[1], []).append(phase_rows)
+            by_env.setdefault(env, []).append(phase_rows)
     for env, runs in by_env.items():
         n = min(len(run) for run in runs)
         steps = np.array([r["env_steps"] for r in runs[0][:n]])
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
         for key, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
             bias = np.array([[r[f"q_bias_{key}"] for r in run[:n]] for run in runs])
-            ret = np.array([[r[f"return_{key}"] for r in run[:n]] for run in runs])
             axes[0].errorbar(steps, bias.mean(0), yerr=bias.std(0), marker="o", capsize=3, color=color, label=label)
+        gap = int(np.nanmax([[r["next_steps"] for r in run[:n]] for run in runs]))
+        for key, label, color in (("return_before", "at the phase (the actor is frozen in it)", "C0"),
+                                  ("return_next", f"{gap:,} env steps after the phase", "C2")):  # fmt: skip
+            ret = np.array([[r[key] for r in run[:n]] for run in runs])
             axes[1].errorbar(steps, ret.mean(0), yerr=ret.std(0), marker="o", capsize=3, color=color, label=label)
         mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
         axes[0].axhline(0.0, color="grey", lw=0.8)
