@@ -375,9 +375,10 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         for key, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
             bias = np.array([[r[f"q_bias_{key}"] for r in run[:n]] for run in runs])
             axes[0].errorbar(steps, bias.mean(0), yerr=bias.std(0), marker="o", capsize=3, color=color, label=label)
-        gap = int(np.nanmax([[r["next_steps"] for r in run[:n]] for run in runs]))
+        gaps = np.array([[r["next_steps"] for r in run[:n]] for run in runs], dtype=float)
+        after = f"{int(np.nanmax(gaps)):,} env steps after the phase" if np.isfinite(gaps).any() else "after the phase"
         for key, label, color in (("return_before", "at the phase (the actor is frozen in it)", "C0"),
-                                  ("return_next", f"{gap:,} env steps after the phase", "C2")):  # fmt: skip
+                                  ("return_next", after, "C2")):  # fmt: skip
             ret = np.array([[r[key] for r in run[:n]] for run in runs])
             axes[1].errorbar(steps, ret.mean(0), yerr=ret.std(0), marker="o", capsize=3, color=color, label=label)
         mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
