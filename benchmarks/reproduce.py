@@ -25,6 +25,8 @@ import argparse
 import csv
 import json
 import os
+import random
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -45,6 +47,7 @@ FIELDS = [
     "mean_return",
     "std_return",
     "phases",
+    "resumed_at",
 ]
 #: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
 PHASE_FIELDS = [
@@ -87,7 +90,39 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     if args["budget_of"]:
         budget = dry_count(args["budget_of"], args["steps"], learning_starts=model.learning_starts, scale=scale).total
     rows: list[dict] = []
-    start = time.perf_counter()
+    phase_rows: list[dict] = []
+    resumed_at: list[int] = []
+    elapsed = 0.0
+    checkpoint = Path(args["out"]) / "checkpoints" / name
+    if not checkpoint.exists() and checkpoint.with_name(name + ".old").exists():  # stopped while replacing it
+        os.replace(checkpoint.with_name(name + ".old"), checkpoint)
+    if args.get("checkpoint") and (checkpoint / "state.json").exists():
+        # continue an interrupted run from its last checkpoint (the episode in progress was cut)
+        state = json.loads((checkpoint / "state.json").read_text())
+        model = type(model).load(checkpoint / "model.zip", env=model.get_env(), device=args["device"])
+        model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+        rng = th.load(checkpoint / "rng.pt", weights_only=False)
+        th.set_rng_state(rng["torch"])
+        np.random.set_state(rng["numpy"])
+        random.setstate(rng["random"])
+        rows, phase_rows, elapsed = state["rows"], state["phase_rows"], state["elapsed"]
+        resumed_at = [*state["resumed_at"], model.num_timesteps]
+    start = time.perf_counter() - elapsed
+
+    def save_checkpoint() -> None:
+        """Everything the run needs to continue: model, optimizers, buffer, RNG states and the rows so far."""
+        tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+        tmp.mkdir(parents=True, exist_ok=True)
+        model.save(tmp / "model.zip")
+        model.save_replay_buffer(tmp / "replay_buffer.pkl")
+        th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
+        state = {"rows": rows, "phase_rows": phase_rows, "elapsed": time.perf_counter() - start, "resumed_at": resumed_at}
+        (tmp / "state.json").write_text(json.dumps(state))
+        old = checkpoint.with_name(checkpoint.name + ".old")
+        if checkpoint.exists():
+            os.replace(checkpoint, old)
+        os.replace(tmp, checkpoint)  # the previous checkpoint goes only once the new one is in place
+        shutil.rmtree(old, ignore_errors=True)
 
     def evaluate() -> None:
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
@@ -97,10 +132,9 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
                 "env_steps": model.num_timesteps, "gradient_steps": model_gradient_count(model).total,
                 "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(mean), 2),
                 "std_return": round(float(std), 2), "phases": getattr(model, "n_stabilization_phases", 0),
+                "resumed_at": " ".join(map(str, resumed_at)),
             }
         )  # fmt: skip
-
-    phase_rows: list[dict] = []
 
     class EvaluateAfterPhase(StabilizationCallback):
         """Evaluates the model as each phase left it, and keeps the phase's diagnostics."""
@@ -120,11 +154,17 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
                 evaluate()
             return budget is None or model_gradient_count(model).total < budget
 
+        def _on_rollout_start(self) -> None:
+            # after the update (and any phase) of the step that was just evaluated
+            at = model.num_timesteps
+            if args.get("checkpoint") and at % eval_every == 0 and at > 0 and at not in resumed_at:
+                save_checkpoint()
+
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
     callbacks: list[BaseCallback] = [Evaluate()]
     if isinstance(model, SPEQ):
         callbacks.append(EvaluateAfterPhase())
-    model.learn(max_steps, callback=callbacks)
+    model.learn(max_steps - model.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed_at)
     # a phase can run after the last step's evaluation (it runs at the end of the rollout): the final
     # row must describe the final model and every update it made
     if not rows or (rows[-1]["env_steps"], rows[-1]["gradient_steps"]) != (
@@ -146,6 +186,7 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
             writer.writeheader()
             writer.writerows(phase_rows)
     os.replace(tmp, path)  # a run is done only once its CSV is complete
+    shutil.rmtree(checkpoint, ignore_errors=True)
     return f"done {name}: return {rows[-1]['mean_return']} after {rows[-1]['env_steps']} steps in {rows[-1]['wall_seconds']} s"
 
 
@@ -413,6 +454,10 @@ def main() -> None:
     run.add_argument("--workers", type=int, default=1)
     run.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     run.add_argument("--device", default="cpu")
+    run.add_argument(
+        "--no-checkpoint", dest="checkpoint", action="store_false",
+        help="do not save <out>/checkpoints/<run>/ at each evaluation (by default an interrupted run continues from it)",
+    )  # fmt: skip
     run.add_argument("--out", default="benchmarks/results/reproduce")
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")

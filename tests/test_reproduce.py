@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from sb3_speq.presets import dry_count
@@ -51,3 +53,32 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
     assert "At the gradient budget of speq (Figure 3)" in table
     for figure in ("figure1_score_vs_gradient_steps.png", "score_vs_env_steps.png", "figure3_equal_budget.png"):
         assert (tmp_path / "figures" / figure).stat().st_size > 10_000, report.stdout
+
+
+def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> None:
+    # killed once its first checkpoint is on disk, then run again: the run continues from there and
+    # makes every online update and phase of the uninterrupted schedule, none twice
+    settings = ["--systems", "speq", "--envs", "Pendulum-v1", "--seeds", "0", "--steps", "600", "--scale", "0.02"]
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", *settings]
+    command += ["--eval-episodes", "1", "--eval-every", "100", "--out", str(tmp_path), "--threads", "1"]
+    state = tmp_path / "checkpoints" / "speq__Pendulum-v1__0" / "state.json"
+    first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 600
+    while not state.exists() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    first.kill()
+    first.wait()
+    csv_path = tmp_path / "runs" / "speq__Pendulum-v1__0.csv"
+    assert state.exists() and not csv_path.exists(), "the run must be stopped after a checkpoint, before its end"
+    checkpointed = json.loads(state.read_text())["rows"][-1]["env_steps"]
+    assert 0 < checkpointed < 600
+
+    subprocess.run(command, check=True, capture_output=True, timeout=900)
+    run = rows(csv_path)
+    assert int(run[-1]["env_steps"]) == 600
+    assert int(run[-1]["gradient_steps"]) == dry_count("speq", 600, learning_starts=100, scale=0.02).total
+    assert run[-1]["resumed_at"] == str(checkpointed)
+    # the evaluations before the checkpoint are kept, none repeated: every 100 steps, and once more
+    # after each phase (every F = 200 steps), and at the end after the last online update
+    assert [int(r["env_steps"]) for r in run] == [100, 200, 200, 300, 400, 400, 500, 600, 600, 600]
+    assert not state.parent.exists()  # a finished run leaves no checkpoint behind
