@@ -63,6 +63,11 @@ PHASE_FIELDS = [
     "mc_return",
     "return_before",
     "return_after",
+    # phases with early stopping (nan otherwise)
+    "updates",
+    "stopped_early",
+    "val_best_step",
+    "val_seconds",
 ]
 
 
@@ -144,8 +149,9 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
             evaluate()
             phase_rows.append(
                 {"phase": model.n_stabilization_phases, "env_steps": model.num_timesteps,
-                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2:-2]},
-                 "return_before": before, "return_after": rows[-1]["mean_return"]}
+                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2:-6]},
+                 "return_before": before, "return_after": rows[-1]["mean_return"],
+                 **{k: round(stats.get(k, float("nan")), 4) for k in PHASE_FIELDS[-4:]}}
             )  # fmt: skip
 
     class Evaluate(BaseCallback):

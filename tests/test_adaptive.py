@@ -115,6 +115,7 @@ def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
     stats = model.stabilize(1_050)
     assert stats["updates"] == 1_050 and stats["stopped_early"] == 0.0
     assert stats["val_checks"] == 12  # 0, 100, ..., 1000 and the last one at 1050
+    assert 0.0 < stats["val_seconds"] < stats["seconds"]
 
 
 def test_improvement_is_sign_safe(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -23,6 +23,7 @@ and an option to restore the best critics:
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -88,9 +89,12 @@ class PhaseValidation:
     best: float = math.inf
     best_step: int = 0
     stop_reason: str = "max_updates"
+    #: wall seconds spent validating: drawing the set, the checks, keeping and restoring the best
+    seconds: float = 0.0
     _best_state: list[th.Tensor] | None = None
 
     def __post_init__(self) -> None:
+        start = time.perf_counter()
         buffer = self.model.replay_buffer
         if not isinstance(buffer, ReplayBuffer | DictReplayBuffer) or type(buffer).__name__ == "HerReplayBuffer":
             raise ValueError(
@@ -105,6 +109,7 @@ class PhaseValidation:
         #: positions the phase may train on: the complement of the validation set
         self.train_positions = np.setdiff1d(np.arange(filled), self.positions, assume_unique=True)
         self._data = self._gather(buffer)
+        self.seconds += time.perf_counter() - start
 
     @th.no_grad()
     def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
@@ -192,6 +197,13 @@ class PhaseValidation:
 
         :param step: updates made so far in the phase
         """
+        start = time.perf_counter()
+        try:
+            return self._check(step)
+        finally:
+            self.seconds += time.perf_counter() - start
+
+    def _check(self, step: int) -> bool:
         value = self.metric()
         self.curve.append((step, value))
         s = self.settings
@@ -210,13 +222,18 @@ class PhaseValidation:
     @th.no_grad()
     def finish(self, step: int) -> None:
         """End of the phase: restore the best critics and targets if asked (and if not the last)."""
+        start = time.perf_counter()
         if self._best_state is not None and self.best_step != step:
             for param, saved in zip(self._params(), self._best_state):
                 param.copy_(saved)
         self._best_state = None
+        self.seconds += time.perf_counter() - start
 
     def summary(self) -> dict[str, float]:
-        """``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``."""
+        """
+        ``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``
+        and ``val_seconds``.
+        """
         values = [v for _, v in self.curve]
         nan = math.nan
         return {
@@ -226,4 +243,5 @@ class PhaseValidation:
             "val_best_step": float(self.best_step) if values else nan,
             "val_checks": float(len(values)),
             "stopped_early": float(self.stop_reason == "plateau"),
+            "val_seconds": self.seconds,
         }

@@ -489,7 +489,8 @@ class SPEQ(SAC):
             the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`), the same
             divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``; with early stopping
             (``stabilization_patience``) also ``val_first``, ``val_best``, ``val_last``,
-            ``val_best_step``, ``val_checks`` and ``stopped_early``
+            ``val_best_step``, ``val_checks``, ``stopped_early`` and ``val_seconds`` (the part of
+            ``seconds`` spent validating)
         """
         _check_int("n_updates", n_updates, 0)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
@@ -620,7 +621,7 @@ class SPEQ(SAC):
         for key in ("q_bias_before", "q_bias_after", "normalized_q_bias_before", "normalized_q_bias_after", "mc_return"):
             self.logger.record(f"speq/phase_{key}", stats[key])
         if validation is not None:
-            for key in ("val_first", "val_best", "val_last", "val_best_step", "stopped_early"):
+            for key in ("val_first", "val_best", "val_last", "val_best_step", "stopped_early", "val_seconds"):
                 self.logger.record(f"speq/phase_{key}", stats[key])
         self._record_counters()
         if self.verbose >= 1:
