@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 #: the paper's order of systems in tables and legends
-ORDER = ["sac", "smr_sac", "droq", "redq", "smr_redq", "speq"]
+ORDER = ["sac", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
 FIELDS = [
     "system",
     "env",
@@ -304,6 +304,7 @@ def report(out: Path) -> None:
                     cells += ["-", "-"]
             grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
             lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
+    lines += phase_table(out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
@@ -358,6 +359,55 @@ def report(out: Path) -> None:
         curves("env_steps", ablations, "Ablations", "ablations.png")
 
 
+def load_phases(out: Path) -> dict[tuple[str, str, str], list[dict]]:
+    """The per-phase CSVs, by (system, env, seed); columns a run did not write are nan."""
+    runs = {}
+    for path in sorted((out / "phases").glob("*.csv")) if (out / "phases").exists() else []:
+        with path.open() as f:
+            phase_rows = [{k: float(v) if k != "phase" else int(v) for k, v in r.items()} for r in csv.DictReader(f)]
+        for r in phase_rows:
+            for key in PHASE_FIELDS:
+                r.setdefault(key, float("nan"))
+        system, env, seed = path.stem.split("__")[:3]
+        runs[(system, env, seed)] = phase_rows
+    return runs
+
+
+def phase_table(out: Path) -> list[str]:
+    """Per system and env: phases, the updates they made, how many stopped early, validation's share of phase time."""
+    by_key: dict[tuple[str, str], list[list[dict]]] = {}
+    for (system, env, _), phase_rows in load_phases(out).items():
+        by_key.setdefault((system, env), []).append(phase_rows)
+    if not by_key:
+        return []
+    lines = [
+        "",
+        "Stabilization phases, per run (mean over seeds; validation share = time validating / phase time; "
+        "'-': not recorded by runs made before the column existed):",
+        "",
+    ]
+    lines += [
+        "| system | env | runs | phases | phase updates | per phase | stopped early | phase minutes | validation share |"
+    ]
+    lines += ["|---|---|---|---|---|---|---|---|---|"]
+    for (system, env), runs in sorted(
+        by_key.items(), key=lambda kv: (kv[0][1], ORDER.index(kv[0][0]) if kv[0][0] in ORDER else 99)
+    ):
+        updates = [sum(r["updates"] for r in run) for run in runs]
+        phases = [len(run) for run in runs]
+        seconds = [sum(r["seconds"] for r in run) for run in runs]
+        early = [sum(r["stopped_early"] == 1.0 for r in run) for run in runs]
+        val = [sum(r["val_seconds"] for r in run) for run in runs]
+        known = np.isfinite(updates).all()
+        share = f"{np.sum(val) / np.sum(seconds):.1%}" if np.isfinite(val).all() and np.sum(seconds) > 0 else "-"
+        lines.append(
+            f"| {system} | {env} | {len(runs)} | {np.mean(phases):.1f} | "
+            + (f"{np.mean(updates):,.0f} | {np.sum(updates) / np.sum(phases):,.0f}" if known else "- | -")
+            + f" | {np.sum(early)} of {np.sum(phases)} | {np.mean(seconds) / 60:.1f} | {share} |"
+        )
+    return lines
+
+
 def _label(system: str, budget_of: str) -> str:
     return f"{system} (stopped at {budget_of}'s gradient budget)" if budget_of else system
 
@@ -401,12 +451,8 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         plt.close(fig)
         print(f"wrote {figures / f'overview_{env}.png'}")
 
-    phase_files = sorted((out / "phases").glob("*.csv")) if (out / "phases").exists() else []
-    by_env: dict[str, list[list[dict]]] = {}
-    for path in phase_files:
-        with path.open() as f:
-            phase_rows = [{k: float(v) if k != "phase" else int(v) for k, v in r.items()} for r in csv.DictReader(f)]
-        system, env, seed = path.stem.split("__")[:3]
+    by_env: dict[tuple[str, str], list[list[dict]]] = {}
+    for (system, env, seed), phase_rows in load_phases(out).items():
         run = sorted((r for r in rows if (r["system"], r["env"], str(r["seed"])) == (system, env, seed)),
                      key=lambda r: (r["env_steps"], r["gradient_steps"]))  # fmt: skip
         for p in phase_rows:  # the actor is frozen in a phase: its effect shows in the evaluation after
@@ -414,8 +460,8 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
             p["return_next"] = later[0]["mean_return"] if later else float("nan")
             p["next_steps"] = later[0]["env_steps"] - p["env_steps"] if later else float("nan")
         if phase_rows:
-            by_env.setdefault(env, []).append(phase_rows)
-    for env, runs in by_env.items():
+            by_env.setdefault((env, system), []).append(phase_rows)
+    for (env, system), runs in by_env.items():
         n = min(len(run) for run in runs)
         steps = np.array([r["env_steps"] for r in runs[0][:n]])
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
@@ -438,11 +484,12 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
             ax.set_xlabel("env steps (phase at this step)")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
-        fig.suptitle(f"SPEQ phases on {env}: mean over {len(runs)} seed(s), bars +-1 std")
+        fig.suptitle(f"{system} phases on {env}: mean over {len(runs)} seed(s), bars +-1 std")
         fig.tight_layout()
-        fig.savefig(figures / f"phases_{env}.png", dpi=110)
+        name = f"phases_{env}.png" if system == "speq" else f"phases_{env}__{system}.png"
+        fig.savefig(figures / name, dpi=110)
         plt.close(fig)
-        print(f"wrote {figures / f'phases_{env}.png'}")
+        print(f"wrote {figures / name}")
 
 
 def main() -> None:
