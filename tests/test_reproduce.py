@@ -51,8 +51,8 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
     table = (tmp_path / "table1.md").read_text()
     assert f"| speq | {speq_budget:,} |" in table
     assert "At the gradient budget of speq (Figure 3)" in table
-    # the phases table: one run, 2 phases (at 100 and 200 env steps) of N = 75,000 x 0.02 updates each
-    assert "| speq | Pendulum-v1 | 1 | 2.0 | 3,000 | 1,500 | 0 of 2 |" in table, table
+    # the phases table: one run, one phase (at F = 200 env steps) of N = 75,000 x 0.02 updates
+    assert "| speq | Pendulum-v1 | 1 | 1.0 | 1,500 | 1,500 | 0 of 1 |" in table, table
     for figure in ("figure1_score_vs_gradient_steps.png", "score_vs_env_steps.png", "figure3_equal_budget.png"):
         assert (tmp_path / "figures" / figure).stat().st_size > 10_000, report.stdout
 
