@@ -49,6 +49,8 @@ FIELDS = [
     "phases",
     "resumed_at",
 ]
+#: updates made, and what early stopping reports (nan for the fields a fixed-N phase does not report)
+EARLY_STOP_FIELDS = ["updates", "stopped_early", "val_best_step", "val_seconds"]
 #: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
 PHASE_FIELDS = [
     "phase",
@@ -63,11 +65,7 @@ PHASE_FIELDS = [
     "mc_return",
     "return_before",
     "return_after",
-    # phases with early stopping (nan otherwise)
-    "updates",
-    "stopped_early",
-    "val_best_step",
-    "val_seconds",
+    *EARLY_STOP_FIELDS,
 ]
 
 
@@ -149,9 +147,9 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
             evaluate()
             phase_rows.append(
                 {"phase": model.n_stabilization_phases, "env_steps": model.num_timesteps,
-                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2:-6]},
+                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2 : PHASE_FIELDS.index("return_before")]},
                  "return_before": before, "return_after": rows[-1]["mean_return"],
-                 **{k: round(stats.get(k, float("nan")), 4) for k in PHASE_FIELDS[-4:]}}
+                 **{k: round(stats.get(k, float("nan")), 4) for k in EARLY_STOP_FIELDS}}
             )  # fmt: skip
 
     class Evaluate(BaseCallback):

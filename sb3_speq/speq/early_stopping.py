@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -93,8 +95,19 @@ class PhaseValidation:
     seconds: float = 0.0
     _best_state: list[th.Tensor] | None = None
 
-    def __post_init__(self) -> None:
+    @contextmanager
+    def _timed(self) -> Iterator[None]:
         start = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.seconds += time.perf_counter() - start
+
+    def __post_init__(self) -> None:
+        with self._timed():
+            self._draw()
+
+    def _draw(self) -> None:
         buffer = self.model.replay_buffer
         if not isinstance(buffer, ReplayBuffer | DictReplayBuffer) or type(buffer).__name__ == "HerReplayBuffer":
             raise ValueError(
@@ -109,7 +122,6 @@ class PhaseValidation:
         #: positions the phase may train on: the complement of the validation set
         self.train_positions = np.setdiff1d(np.arange(filled), self.positions, assume_unique=True)
         self._data = self._gather(buffer)
-        self.seconds += time.perf_counter() - start
 
     @th.no_grad()
     def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
@@ -197,20 +209,15 @@ class PhaseValidation:
 
         :param step: updates made so far in the phase
         """
-        start = time.perf_counter()
-        try:
-            return self._check(step)
-        finally:
-            self.seconds += time.perf_counter() - start
-
-    def _check(self, step: int) -> bool:
-        value = self.metric()
+        with self._timed():
+            value = self.metric()
         self.curve.append((step, value))
         s = self.settings
         if not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best):
             self.best, self.best_step = value, step
             if s.restore_best:
-                self._best_state = [p.detach().clone() for p in self._params()]
+                with self._timed():
+                    self._best_state = [p.detach().clone() for p in self._params()]
         if step >= s.min_steps and step - self.best_step >= s.patience:
             self.stop_reason = "plateau"
             return True
@@ -222,12 +229,11 @@ class PhaseValidation:
     @th.no_grad()
     def finish(self, step: int) -> None:
         """End of the phase: restore the best critics and targets if asked (and if not the last)."""
-        start = time.perf_counter()
-        if self._best_state is not None and self.best_step != step:
-            for param, saved in zip(self._params(), self._best_state):
-                param.copy_(saved)
+        with self._timed():
+            if self._best_state is not None and self.best_step != step:
+                for param, saved in zip(self._params(), self._best_state):
+                    param.copy_(saved)
         self._best_state = None
-        self.seconds += time.perf_counter() - start
 
     def summary(self) -> dict[str, float]:
         """
