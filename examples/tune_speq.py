@@ -9,7 +9,9 @@ front of (F, N) choices.
         --storage speq-hopper.log --study-name speq-hopper   # run it in several shells to share the study
 
 Several processes (or machines, with an SQL --storage URL) given the same --storage and --study-name
-fill one study. ``--early-stopping on`` also searches the patience and ``min_delta`` of adaptive
+fill one study, and ``--trials`` is the study's total: a study resumed from its storage runs only the
+trials it still lacks (counting completed ones), so an interrupted run continues with the same command.
+``--early-stopping on`` also searches the patience and ``min_delta`` of adaptive
 phases (``stabilization_patience``, N becomes the maximum); ``both`` runs a fixed-N study and an
 early-stopping study with the same seeds and draws both Pareto fronts in one figure.
 """
@@ -38,7 +40,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="Pendulum-v1")
     parser.add_argument("--steps", type=int, default=3_000, help="env steps per trial")
-    parser.add_argument("--trials", type=int, default=20)
+    parser.add_argument("--trials", type=int, default=20, help="completed trials per study, resumed ones included")
     parser.add_argument("--cost", choices=["gradient_steps", "seconds"], default="gradient_steps")
     parser.add_argument("--learning-starts", type=int, default=500)
     parser.add_argument("--freq-range", type=int, nargs=2, default=[250, 3_000], help="F search range (log scale)")
@@ -88,7 +90,14 @@ def main() -> None:
             study_name=name,
             load_if_exists=name is not None,
         )
-        study.optimize(lambda trial, adaptive=adaptive: objective(trial, adaptive), n_trials=args.trials)
+        complete = (optuna.trial.TrialState.COMPLETE,)
+        missing = max(0, args.trials - len(study.get_trials(deepcopy=False, states=complete)))
+        study.optimize(
+            lambda trial, adaptive=adaptive: objective(trial, adaptive),
+            n_trials=missing,
+            # other processes filling the same study count too
+            callbacks=[optuna.study.MaxTrialsCallback(args.trials, states=complete)],
+        )
         studies["early stopping" if adaptive else "fixed N"] = study
 
     import matplotlib

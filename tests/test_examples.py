@@ -69,3 +69,29 @@ def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
     assert "Pareto front, fixed N" in result.stdout and "Pareto front, early stopping" in result.stdout
     assert "patience=" in result.stdout
     assert (tmp_path / "front.png").stat().st_size > 0
+
+
+def test_tune_example_resumes_a_study_to_its_total(tmp_path: Path) -> None:
+    storage = tmp_path / "study.log"
+    for trials in ("1", "2", "2"):  # the last run finds the study full and runs nothing
+        result = subprocess.run(
+            [
+                sys.executable,
+                str(ROOT / "examples" / "tune_speq.py"),
+                "--steps", "200", "--trials", trials, "--learning-starts", "100",
+                "--freq-range", "100", "200", "--steps-range", "10", "30", "--eval-episodes", "1",
+                "--storage", str(storage), "--study-name", "resume", "--plot", str(tmp_path / "front.png"),
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            check=False,
+        )  # fmt: skip
+        assert result.returncode == 0, result.stderr[-2000:]
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    study = optuna.load_study(study_name="resume", storage=JournalStorage(JournalFileBackend(str(storage))))
+    assert len(study.trials) == 2
+    assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
