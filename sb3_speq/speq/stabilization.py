@@ -324,8 +324,10 @@ class FastStabilization:
             warnings.warn(f"SPEQ: torch.compile of the phase update failed ({error!r}); using the eager update")
             self.loss_fn, self.compiled = phase_loss, False
             loss = phase_loss(*args, self.widths, self.n_layers)
-        if check_finite and not th.isfinite(loss):
-            raise NonFiniteLoss(loss.item())
+        if check_finite:  # one read of the scalar, cheaper than th.isfinite (a few small ops per update)
+            value = loss.item()
+            if not math.isfinite(value):
+                raise NonFiniteLoss(value)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
