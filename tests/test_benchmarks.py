@@ -1,0 +1,30 @@
+"""The speed benchmarks run and print what they measured (tiny sizes; the numbers are not checked)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args: str) -> str:
+    result = subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return result.stdout
+
+
+def test_stabilization_speed_runs(tmp_path: Path) -> None:
+    out = tmp_path / "speed.json"
+    stdout = _run("benchmarks/stabilization_speed.py", "--problems", "hopper", "--buffer-size", "2000",
+                  "--updates", "20", "--repeats", "1", "--no-compile", "--threads", "1", "--json", str(out))  # fmt: skip
+    assert "| hopper (11/3) |" in stdout
+    row = json.loads(out.read_text())["results"][0]
+    assert row["reference_ms"] > 0 and row["eager_ms"] > 0
+
+
+def test_phase_breakdown_runs() -> None:
+    stdout = _run("benchmarks/phase_breakdown.py", "--eager", "--updates", "20", "--threads", "1")
+    assert "| Adam.step() |" in stdout and "ms per update" in stdout
