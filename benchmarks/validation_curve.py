@@ -34,6 +34,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", default=None, help="also write the curve here")
+    parser.add_argument("--plot", default=None, help="also draw the curve here (.png)")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     model = SPEQ.load(args.model, device="cpu")
@@ -64,6 +65,30 @@ def main() -> None:
     print({k: round(v, 4) for k, v in stats.items()})
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "curve": rows, "stats": stats}, indent=2))
+    if args.plot:
+        plot(rows, args.plot, f"one phase at {model.num_timesteps:,} env steps ({model.replay_buffer.size():,} transitions)")  # type: ignore[union-attr]
+
+
+def plot(rows: list[dict[str, float]], path: str, title: str) -> None:
+    """Each series against the phase's updates, one panel each."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    updates = [row["update"] for row in rows]
+    series = [("td", "held-out TD error (\"td\")"), ("policy", "held-out policy loss (\"policy\")"),
+              ("q_bias", "Q-bias against the MC return")]  # fmt: skip
+    fig, axes = plt.subplots(1, len(series), figsize=(11, 3.2))
+    for ax, (key, label) in zip(axes, series):
+        ax.plot(updates, [row[key] for row in rows], marker="o", markersize=3)
+        ax.set_title(label, fontsize=9)
+        ax.set_xlabel("updates in the phase")
+        ax.grid(alpha=0.3)
+    axes[-1].axhline(0.0, color="grey", linewidth=0.8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
 
 
 if __name__ == "__main__":

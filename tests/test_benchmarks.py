@@ -39,8 +39,10 @@ def test_validation_curve_runs(tmp_path: Path) -> None:
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     out = tmp_path / "curve.json"
     stdout = _run("benchmarks/validation_curve.py", "--model", str(tmp_path / "model.zip"), "--buffer",
-                  str(tmp_path / "buffer.pkl"), "--updates", "40", "--check-freq", "20", "--json", str(out))  # fmt: skip
+                  str(tmp_path / "buffer.pkl"), "--updates", "40", "--check-freq", "20", "--json", str(out),
+                  "--plot", str(tmp_path / "curve.png"))  # fmt: skip
     assert "update | td | policy | q_bias" in stdout
     curve = json.loads(out.read_text())["curve"]
     assert [row["update"] for row in curve] == [0, 20, 40]  # the phase ran all its updates
     assert curve[0]["td"] != curve[-1]["td"]  # and the critics changed
+    assert (tmp_path / "curve.png").stat().st_size > 0
