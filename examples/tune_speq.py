@@ -126,7 +126,9 @@ def main() -> None:
         args.cost.replace("_", " ") + (" (each network update counted once)" if args.cost == "gradient_steps" else "")
     )
     ax.set_ylabel(f"mean return ({args.eval_episodes} episodes)")
-    ax.set_title(f"SPEQ on {args.env}, {args.steps:,} env steps: return against compute ({args.trials} trials each)")
+    ax.set_title(
+        f"SPEQ on {args.env}, {args.steps:,} env steps:\nreturn against compute ({args.trials} trials each)", fontsize=10
+    )
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(args.plot, dpi=120)
