@@ -51,14 +51,14 @@ def test_docs_build(tmp_path: Path) -> None:
     assert (tmp_path / "site" / "speq" / "index.html").exists()
 
 
-def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
+def _tune(*args: str) -> str:
+    """Run examples/tune_speq.py with tiny settings (and ``args``); return its stdout."""
     result = subprocess.run(
         [
             sys.executable,
             str(ROOT / "examples" / "tune_speq.py"),
-            "--steps", "300", "--trials", "2", "--learning-starts", "100",
-            "--freq-range", "100", "200", "--steps-range", "10", "30", "--eval-episodes", "1",
-            "--plot", str(tmp_path / "front.png"), "--early-stopping", "both",
+            "--learning-starts", "100", "--freq-range", "100", "200", "--steps-range", "10", "30",
+            "--eval-episodes", "1", *args,
         ],
         capture_output=True,
         text=True,
@@ -66,28 +66,21 @@ def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
         check=False,
     )  # fmt: skip
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "Pareto front, fixed N" in result.stdout and "Pareto front, early stopping" in result.stdout
-    assert "patience=" in result.stdout
+    return result.stdout
+
+
+def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
+    stdout = _tune("--steps", "300", "--trials", "2", "--plot", str(tmp_path / "front.png"), "--early-stopping", "both")
+    assert "Pareto front, fixed N" in stdout and "Pareto front, early stopping" in stdout
+    assert "patience=" in stdout
     assert (tmp_path / "front.png").stat().st_size > 0
 
 
 def test_tune_example_resumes_a_study_to_its_total(tmp_path: Path) -> None:
     storage = tmp_path / "study.log"
     for trials in ("1", "2", "2"):  # the last run finds the study full and runs nothing
-        result = subprocess.run(
-            [
-                sys.executable,
-                str(ROOT / "examples" / "tune_speq.py"),
-                "--steps", "200", "--trials", trials, "--learning-starts", "100",
-                "--freq-range", "100", "200", "--steps-range", "10", "30", "--eval-episodes", "1",
-                "--storage", str(storage), "--study-name", "resume", "--plot", str(tmp_path / "front.png"),
-            ],
-            capture_output=True,
-            text=True,
-            timeout=600,
-            check=False,
-        )  # fmt: skip
-        assert result.returncode == 0, result.stderr[-2000:]
+        _tune("--steps", "200", "--trials", trials, "--storage", str(storage), "--study-name", "resume",
+              "--plot", str(tmp_path / "front.png"))  # fmt: skip
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend
