@@ -99,7 +99,7 @@ class ReferencePhase:
             for q, target in zip(self.q, self.q_target):
                 for p, p_target in zip(q.parameters(), target.parameters()):
                     p_target.mul_(1 - self.tau).add_(self.tau * p)
-        return loss.item()
+        return loss.item()  # type: ignore[union-attr]
 
 
 def make_buffer(obs_dim: int, act_dim: int, size: int, seed: int) -> dict[str, np.ndarray]:
