@@ -276,6 +276,10 @@ def report(out: Path) -> None:
             cells.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f}" if scores else "-")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     budget_rows = [r for r in rows if r["budget_of"]]
+    # the budget's own system, run without a budget, ends exactly on it: it belongs in the comparison
+    budgeted = {(r["system"], r["env"]) for r in budget_rows}
+    budget_rows += [r for r in main_rows if r["system"] in {b["budget_of"] for b in budget_rows}
+                    and (r["system"], r["env"]) not in budgeted]  # fmt: skip
     if budget_rows:
         # Figure 3 as a table: every system stopped at the same gradient budget
         last: dict[tuple[str, str, int], dict] = {}
@@ -285,7 +289,7 @@ def report(out: Path) -> None:
                 last[key] = r
         budget_envs = sorted({k[1] for k in last})
         budget_systems = sorted({k[0] for k in last}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
-        budget_of = sorted({r["budget_of"] for r in budget_rows})
+        budget_of = sorted({r["budget_of"] for r in budget_rows if r["budget_of"]})
         lines += ["", f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
                   "and the env steps each system reached within the budget", ""]  # fmt: skip
         lines += ["| system | " + " | ".join(f"{e} score | {e} env steps" for e in budget_envs) + " | gradient steps |"]
@@ -308,13 +312,13 @@ def report(out: Path) -> None:
     print("\n".join(lines))
 
     def curves(x_key: str, selected: list[str], title: str, filename: str, budget: bool = False) -> None:
-        source = [r for r in rows if bool(r["budget_of"]) == budget and r["system"] in selected]
+        source = [r for r in (budget_rows if budget else main_rows) if r["system"] in selected]
         panels = sorted({r["env"] for r in source})
         fig, axes = plt.subplots(1, len(panels), figsize=(max(6.5, 4.5 * len(panels)), 3.8), squeeze=False)
         for ax, e in zip(axes[0], panels):
             for s in selected:
-                runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in
-                        sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})]  # fmt: skip
+                seeds = sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})
+                runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in seeds]
                 runs = [sorted(run, key=lambda r: r["env_steps"]) for run in runs if run]
                 if not runs:
                     continue
@@ -323,7 +327,7 @@ def report(out: Path) -> None:
                 y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
                 keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
                 color = f"C{selected.index(s)}"  # one colour per system across panels
-                ax.plot(x[keep], y.mean(0)[keep], label=s, color=color)
+                ax.plot(x[keep], y.mean(0)[keep], label=f"{s} (seeds {', '.join(map(str, seeds))})", color=color)
                 ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
             ax.set_title(e)
             ax.set_xlabel(x_key.replace("_", " "))
@@ -335,7 +339,7 @@ def report(out: Path) -> None:
         for ax in axes[0]:
             if ax.lines:
                 ax.legend(fontsize=8)
-        fig.suptitle(f"{title} (scale {', '.join(map(str, scales))})")
+        fig.suptitle(f"{title}\nscale {', '.join(map(str, scales))}; line: mean over seeds, band: min to max", fontsize=10)
         fig.tight_layout()
         fig.savefig(figures / filename, dpi=110)
         plt.close(fig)
@@ -345,8 +349,8 @@ def report(out: Path) -> None:
     main_systems = [s for s in ORDER if s in systems]
     curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
     curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
-    if any(r["budget_of"] for r in rows):
-        curves("gradient_steps", sorted({r["system"] for r in rows if r["budget_of"]}),
+    if budget_rows:
+        curves("gradient_steps", budget_systems,
                "Figure 3: all systems at SPEQ's gradient budget", "figure3_equal_budget.png", budget=True)  # fmt: skip
     sweep = [s for s in ["droq_utd2", "droq_utd3", "droq_utd9", "droq", "speq"] if s in systems]
     if len(sweep) > 2:
@@ -431,8 +435,10 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
             y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
             for ax, x_key in zip(axes, ("env_steps", "gradient_steps")):
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
-                ax.plot(x, y.mean(0), color=f"C{i}", label=_label(*key))
-                ax.fill_between(x, y.mean(0) - y.std(0), y.mean(0) + y.std(0), color=f"C{i}", alpha=0.2)
+                keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
+                mean, std = y.mean(0)[keep], y.std(0)[keep]
+                ax.plot(x[keep], mean, color=f"C{i}", label=_label(*key))
+                ax.fill_between(x[keep], mean - std, mean + std, color=f"C{i}", alpha=0.2)
             seeds_text.append(f"{_label(*key)}: seeds {', '.join(map(str, sorted(groups[key])))}")
         axes[0].set_xlabel("env steps")
         axes[1].set_xlabel("gradient steps (each update of each network counted once)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import subprocess
 import sys
 import time
@@ -51,6 +52,11 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
     table = (tmp_path / "table1.md").read_text()
     assert f"| speq | {speq_budget:,} |" in table
     assert "At the gradient budget of speq (Figure 3)" in table
+    # SPEQ's own run ends on its budget, so it is in the Figure 3 table beside the stopped SAC run
+    budget_table = table.split("At the gradient budget of speq")[1].split("Stabilization phases")[0]
+    assert re.search(rf"\| speq \| [-\d.]+ \+- [\d.]+ \(1\) \| 200 \| {speq_budget:,} \|", budget_table), budget_table
+    sac_steps = int(budget[-1]["env_steps"])
+    assert re.search(rf"\| sac \| [-\d.]+ \+- [\d.]+ \(1\) \| {sac_steps:,} \|", budget_table), budget_table
     # the phases table: one run, one phase (at F = 200 env steps) of N = 75,000 x 0.02 updates
     assert "| speq | Pendulum-v1 | 1 | 1.0 | 1,500 | 1,500 | 0 of 1 |" in table, table
     for figure in ("figure1_score_vs_gradient_steps.png", "score_vs_env_steps.png", "figure3_equal_budget.png"):
