@@ -14,6 +14,11 @@ then Table 1, the figures and aggregate metrics (IQM with bootstrap confidence i
     # Figure 3: every system stopped at SPEQ's gradient budget
     python benchmarks/reproduce.py run --systems sac droq redq speq --budget-of speq --steps 300000 ...
 
+    # a variant of a preset: constructor arguments that win over the preset's, saved and reported
+    # as <system>+<tag> (here speq_adaptive+warmup35k)
+    python benchmarks/reproduce.py run --systems speq_adaptive --set stabilization_min_steps=35000 \
+        --tag warmup35k ...
+
 ``--scale`` shrinks the random start steps, F, N and the evaluation interval together; ``--steps``
 is the number of env steps itself. Evaluation as in the paper: every 1,000 env steps (scaled), 10
 deterministic episodes on a separate env. Every figure and table is labelled with the scale it ran at.
@@ -22,14 +27,17 @@ deterministic episodes on a separate env. Every figure and table is labelled wit
 from __future__ import annotations
 
 import argparse
+import ast
 import csv
 import json
 import os
 import random
+import re
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -81,12 +89,15 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     from sb3_speq.speq.schedule import StabilizationCallback
 
     th.set_num_threads(args["threads"])
+    preset, overrides = system, args.get("overrides", {})
+    if args.get("tag"):
+        system = f"{preset}+{args['tag']}"  # the variant's name in file names, CSVs and the report
     name = f"{system}__{env_id}__{seed}" + (f"__budget-{args['budget_of']}" if args["budget_of"] else "")
     path = Path(args["out"]) / "runs" / f"{name}.csv"
     if path.exists():
         return f"skip {name} (done)"
     scale = args["scale"]
-    model = make_model(system, env_id, scale=scale, seed=seed, device=args["device"])
+    model = make_model(preset, env_id, scale=scale, seed=seed, device=args["device"], **overrides)
     eval_env = gym.make(env_id)
     eval_every = args.get("eval_every") or max(int(1_000 * scale), 1)
     budget = None
@@ -314,6 +325,8 @@ def report(out: Path) -> None:
     def curves(x_key: str, selected: list[str], title: str, filename: str, budget: bool = False) -> None:
         source = [r for r in (budget_rows if budget else main_rows) if r["system"] in selected]
         panels = sorted({r["env"] for r in source})
+        if not panels:
+            return
         fig, axes = plt.subplots(1, len(panels), figsize=(max(6.5, 4.5 * len(panels)), 3.8), squeeze=False)
         for ax, e in zip(axes[0], panels):
             for s in selected:
@@ -346,7 +359,8 @@ def report(out: Path) -> None:
         print(f"wrote {figures / filename}")
 
     overview(rows, out, plt)
-    main_systems = [s for s in ORDER if s in systems]
+    # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
+    main_systems = [s for s in systems if s.split("+")[0] in ORDER]
     curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
     curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
     if budget_rows:
@@ -496,6 +510,20 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         print(f"wrote {figures / name}")
 
 
+def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+    """``["key=value", ...]`` to constructor arguments; a value is a Python literal, else a string."""
+    overrides: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.isidentifier():
+            raise SystemExit(f"--set: expected KEY=VALUE with KEY a parameter name, got {pair!r}")
+        try:
+            overrides[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            overrides[key] = value
+    return overrides
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -515,6 +543,12 @@ def main() -> None:
         "--no-checkpoint", dest="checkpoint", action="store_false",
         help="do not save <out>/checkpoints/<run>/ at each evaluation (by default an interrupted run continues from it)",
     )  # fmt: skip
+    run.add_argument(
+        "--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
+        help="constructor arguments that win over every preset's (Python literals, e.g. "
+        "stabilization_min_steps=35000); needs --tag",
+    )  # fmt: skip
+    run.add_argument("--tag", default="", help="names the --set variant: its runs are <system>+<tag>")
     run.add_argument("--out", default="benchmarks/results/reproduce")
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
@@ -528,7 +562,10 @@ def main() -> None:
     unknown = [s for s in args.systems if s not in PRESETS]
     if unknown:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
-    settings = vars(args) | {"out": str(out)}
+    overrides = parse_overrides(args.overrides)
+    if overrides and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"--set needs a --tag of letters, digits, '_', '.' or '-' to name the variant, got {args.tag!r}")
+    settings = vars(args) | {"out": str(out), "overrides": overrides}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
     if args.workers <= 1:
         for job in jobs:

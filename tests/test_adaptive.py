@@ -109,6 +109,22 @@ def test_a_plateau_stops_the_phase_at_the_expected_update(monkeypatch: pytest.Mo
     assert model.n_stabilization_phases == 1
 
 
+def test_min_steps_is_a_warm_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    # the metric is lowest before the first update, then rises and falls (as the held-out TD error of
+    # a Hopper phase does); the checks of the warm-up (0 and 100) are recorded but cannot be the best
+    model = adaptive(stabilization_min_steps=200)
+    steps = scripted(monkeypatch, [1.0, 5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 2.0])
+    stats = model.stabilize(2_000)
+    assert steps == [0, 100, 200, 300, 400, 500, 600]
+    assert stats["updates"] == 600 and stats["stopped_early"] == 1.0
+    assert (stats["val_first"], stats["val_best"], stats["val_best_step"]) == (1.0, 3.0, 300)
+    # without the warm-up the same curve stops at 300 and restores the critics the phase started from
+    model = adaptive()
+    scripted(monkeypatch, [1.0, 5.0, 4.0, 3.0, 3.0])
+    stats = model.stabilize(2_000)
+    assert (stats["updates"], stats["val_best_step"]) == (300, 0)
+
+
 def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
     model = adaptive(stabilization_min_delta=0.01)
     scripted(monkeypatch, [100.0 * 0.9**k for k in range(30)])

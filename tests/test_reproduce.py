@@ -63,6 +63,21 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
         assert (tmp_path / "figures" / figure).stat().st_size > 10_000, report.stdout
 
 
+def test_a_variant_of_a_preset(tmp_path: Path) -> None:
+    # --set overrides the preset's arguments; --tag names the variant in files, CSVs and the report
+    out = ["--out", str(tmp_path), "--threads", "1"]
+    variant = ["--set", "stabilization_min_steps=1000", "--tag", "warmup"]
+    harness("run", "--systems", "speq_adaptive", *variant, *COMMON, *out)
+    run = rows(tmp_path / "runs" / "speq_adaptive+warmup__Pendulum-v1__0.csv")
+    assert {r["system"] for r in run} == {"speq_adaptive+warmup"}
+    (phase,) = rows(tmp_path / "phases" / "speq_adaptive+warmup__Pendulum-v1__0.csv")
+    assert 1_000 <= float(phase["updates"]) <= 1_500  # the warm-up of 1,000; N = 75,000 x 0.02
+    assert "| speq_adaptive+warmup | Pendulum-v1 | 1 | 1.0 |" in (harness("report", *out[:2]).stdout)
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", "--set", "n=1", *COMMON, *out]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode != 0 and "--set needs a --tag" in result.stderr
+
+
 def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> None:
     # killed once its first checkpoint is on disk, then run again: the run continues from there and
     # makes every online update and phase of the uninterrupted schedule, none twice

@@ -15,9 +15,11 @@ and an option to restore the best critics:
   policy, so that two checks differ only because the critics changed:
   ``"td"`` is the critic loss (:func:`~sb3_speq.speq.losses.critic_loss`) against the usual soft
   TD target; ``"policy"`` is the actor loss ``alpha log pi(a|s) - mean_i Q_i(s, a)`` the authors use.
-- **Stopping.** Checked every ``check_freq`` updates once ``min_steps`` are done: an improvement is
+- **Stopping.** Checked every ``check_freq`` updates: an improvement is
   ``best - value > min_delta * |best|`` (safe for negative values, unlike ``value < 0.999 best``);
-  the phase stops after ``patience`` updates without one, or at N.
+  the phase stops after ``patience`` updates without one, or at N. The first ``min_steps`` updates
+  are a warm-up: their checks are recorded but none of them can be the best (to stop at, or to be
+  restored), so a phase keeps at least ``min_steps`` updates.
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ class EarlyStopping:
     :param patience: stop after this many updates without improvement
     :param check_freq: updates between two checks of the validation metric (the paper's N stays
         the maximum)
-    :param min_steps: no stop before this many updates
+    :param min_steps: a warm-up: no stop before this many updates, and no check before them
+        counts as the best
     :param min_delta: relative improvement that counts: ``best - value > min_delta * |best|``
     :param metric: ``"td"`` or ``"policy"``
     :param fraction: share of the buffer held out for validation
@@ -213,12 +216,15 @@ class PhaseValidation:
             value = self.metric()
         self.curve.append((step, value))
         s = self.settings
-        if not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best):
+        # a warm-up: before min_steps the curve is recorded, but no check can become the best (so
+        # restore_best cannot undo the updates min_steps asked for) and none can stop the phase
+        eligible = step >= s.min_steps
+        if eligible and (not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best)):
             self.best, self.best_step = value, step
             if s.restore_best:
                 with self._timed():
                     self._best_state = [p.detach().clone() for p in self._params()]
-        if step >= s.min_steps and step - self.best_step >= s.patience:
+        if eligible and step - self.best_step >= s.patience:
             self.stop_reason = "plateau"
             return True
         return False
@@ -244,9 +250,9 @@ class PhaseValidation:
         nan = math.nan
         return {
             "val_first": values[0] if values else nan,
-            "val_best": self.best if values else nan,
+            "val_best": self.best if math.isfinite(self.best) else nan,
             "val_last": values[-1] if values else nan,
-            "val_best_step": float(self.best_step) if values else nan,
+            "val_best_step": float(self.best_step) if math.isfinite(self.best) else nan,
             "val_checks": float(len(values)),
             "stopped_early": float(self.stop_reason == "plateau"),
             "val_seconds": self.seconds,

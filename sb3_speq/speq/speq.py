@@ -120,7 +120,9 @@ class SPEQ(SAC):
         metric has not improved for this many updates; ``stabilization_steps`` (N) stays the
         maximum. See :mod:`sb3_speq.speq.early_stopping` and docs/adaptive.md
     :param stabilization_check_freq: updates between two checks of the validation metric
-    :param stabilization_min_steps: no early stop before this many updates of a phase
+    :param stabilization_min_steps: a warm-up of this many updates at the start of each phase: no
+        early stop before it ends, and no check within it counts as the best (so restoring the best
+        critics keeps at least these updates)
     :param stabilization_min_delta: the relative improvement that counts:
         ``best - value > min_delta * |best|``
     :param stabilization_metric: ``"td"`` (the online critics' TD error on the validation set
