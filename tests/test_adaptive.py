@@ -125,6 +125,15 @@ def test_min_steps_is_a_warm_up(monkeypatch: pytest.MonkeyPatch) -> None:
     assert (stats["updates"], stats["val_best_step"]) == (300, 0)
 
 
+def test_a_phase_that_ends_within_the_warm_up(capsys: pytest.CaptureFixture[str]) -> None:
+    model = adaptive(stabilization_min_steps=1_000, verbose=1)
+    stats = model.stabilize(250)  # by hand, shorter than the warm-up: no check counts, nothing restored
+    assert stats["updates"] == 250 and stats["stopped_early"] == 0.0
+    assert np.isnan(stats["val_best"]) and np.isnan(stats["val_best_step"]) and stats["val_checks"] == 4
+    line = capsys.readouterr().out.splitlines()[-1]
+    assert "best nan at update nan" in line and "ran all 250" in line and "restored" not in line
+
+
 def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
     model = adaptive(stabilization_min_delta=0.01)
     scripted(monkeypatch, [100.0 * 0.9**k for k in range(30)])

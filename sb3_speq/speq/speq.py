@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Any, ClassVar, TypeVar
@@ -635,11 +636,13 @@ class SPEQ(SAC):
             )
             if validation is not None:
                 summary = validation.summary()
+                best_step = summary["val_best_step"]  # nan when the phase ended within the warm-up
+                restored = self.stabilization_restore_best and math.isfinite(best_step) and best_step != done
                 print(
                     f"  validation {self.stabilization_metric}: {summary['val_first']:.4g} -> best {summary['val_best']:.4g} "
-                    f"at update {int(summary['val_best_step'])} -> {summary['val_last']:.4g}; "
+                    f"at update {best_step:.0f} -> {summary['val_last']:.4g}; "
                     + (f"stopped early after {done} of {n_updates}" if summary["stopped_early"] else f"ran all {done}")
-                    + (", best critics restored" if self.stabilization_restore_best else ""),
+                    + (", best critics restored" if restored else ""),
                     file=sys.stdout,
                 )
         return stats
