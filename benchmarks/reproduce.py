@@ -59,6 +59,12 @@ FIELDS = [
 ]
 #: updates made, and what early stopping reports (nan for the fields a fixed-N phase does not report)
 EARLY_STOP_FIELDS = ["updates", "stopped_early", "val_best_step", "val_seconds"]
+#: axis labels of the figures, with units
+AXIS_LABELS = {
+    "env_steps": "env steps",
+    "gradient_steps": "gradient steps (each update of each network counted once)",
+    "mean_return": "return (mean of the deterministic evaluation episodes)",
+}
 #: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
 PHASE_FIELDS = [
     "phase",
@@ -343,8 +349,8 @@ def report(out: Path) -> None:
                 ax.plot(x[keep], y.mean(0)[keep], label=f"{s} (seeds {', '.join(map(str, seeds))})", color=color)
                 ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
             ax.set_title(e)
-            ax.set_xlabel(x_key.replace("_", " "))
-            ax.set_ylabel("mean return")
+            ax.set_xlabel(AXIS_LABELS[x_key])
+            ax.set_ylabel(AXIS_LABELS["mean_return"])
             if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
                 ax.set_xscale("log")
             else:
@@ -454,11 +460,11 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
                 ax.plot(x[keep], mean, color=f"C{i}", label=_label(*key))
                 ax.fill_between(x[keep], mean - std, mean + std, color=f"C{i}", alpha=0.2)
             seeds_text.append(f"{_label(*key)}: seeds {', '.join(map(str, sorted(groups[key])))}")
-        axes[0].set_xlabel("env steps")
-        axes[1].set_xlabel("gradient steps (each update of each network counted once)")
+        axes[0].set_xlabel(AXIS_LABELS["env_steps"])
+        axes[1].set_xlabel(AXIS_LABELS["gradient_steps"])
         axes[1].set_xscale("log")
         for ax in axes:
-            ax.set_ylabel("return (mean of 10 deterministic episodes)")
+            ax.set_ylabel(AXIS_LABELS["mean_return"])
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=8, loc="upper left")
         scale = sorted({r["scale"] for r in rows if r["env"] == env})
@@ -497,7 +503,7 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         axes[0].set_ylabel("Q-bias: mean Q(s, a) - discounted MC return")
         axes[0].set_title(f"critics on the buffer's last 10 episodes (MC return {np.nanmean(mc[:, -1]):.0f} at the end)",
                           fontsize=9)  # fmt: skip
-        axes[1].set_ylabel("return (mean of 10 deterministic episodes)")
+        axes[1].set_ylabel(AXIS_LABELS["mean_return"])
         for ax in axes:
             ax.set_xlabel("env steps (phase at this step)")
             ax.legend(fontsize=8)
