@@ -63,7 +63,7 @@ EARLY_STOP_FIELDS = ["updates", "stopped_early", "val_best_step", "val_seconds"]
 AXIS_LABELS = {
     "env_steps": "env steps",
     "gradient_steps": "gradient steps (each update of each network counted once)",
-    "mean_return": "return (mean of the deterministic evaluation episodes)",
+    "mean_return": "return (mean of eval episodes)",
 }
 #: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
 PHASE_FIELDS = [
