@@ -1,0 +1,86 @@
+"""
+A fixed-seed eager run whose every number is recorded (``tests/data/refactor_reference.npz``), so
+that a change meant to move code and not numbers can be checked bit for bit
+(``tests/test_refactor_reference.py``).
+
+    python -m tests.refactor_reference   # rewrite the reference (only when numbers are meant to change)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_speq import SPEQ, StabilizationCallback
+
+REFERENCE = Path(__file__).parent / "data" / "refactor_reference.npz"
+#: statistics that measure time, not numbers
+TIMING_KEYS = ("seconds", "val_seconds")
+#: the two runs: Pendulum-v1, 2,000 env steps, phases at 1,000 and 2,000, with and without early stopping
+CASES: dict[str, dict[str, Any]] = {
+    "fixed_n": {},
+    "early_stopping": {"stabilization_patience": 60, "stabilization_check_freq": 20, "stabilization_min_steps": 40},
+}
+
+
+def platform() -> str:
+    """What the numbers depend on besides the code: torch's version, the CPU kernels, a matmul's bits."""
+    gen = th.Generator().manual_seed(0)
+    x = th.randn(257, 129, generator=gen)
+    canary = hashlib.sha256(th.tanh(x @ x.T).numpy().tobytes()).hexdigest()[:16]
+    return f"torch {th.__version__}, {th.backends.cpu.get_cpu_capability()}, canary {canary}"
+
+
+def run(case: str) -> dict[str, np.ndarray]:
+    """Train the case and return its parameters, counters and phase statistics by name."""
+    th.set_num_threads(1)
+    phases: list[dict[str, float]] = []
+
+    class Record(StabilizationCallback):
+        def on_phase_end(self, stats: dict[str, float]) -> None:
+            phases.append({k: v for k, v in stats.items() if k not in TIMING_KEYS})
+
+    model = SPEQ(
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=500,
+        batch_size=64,
+        stabilization_freq=1_000,
+        stabilization_steps=600,
+        stabilization_compile=False,
+        policy_kwargs={"net_arch": [64, 64], "dropout_rate": 0.05},
+        seed=0,
+        **CASES[case],
+    )
+    model.learn(2_000, callback=Record())
+    out: dict[str, np.ndarray] = {}
+    for name, module in (("critic", model.critic), ("critic_target", model.critic_target), ("actor", model.actor)):
+        for key, value in module.state_dict().items():
+            out[f"{case}/{name}/{key}"] = value.detach().numpy().copy()
+    out[f"{case}/log_ent_coef"] = model.log_ent_coef.detach().numpy().copy()
+    counters = ("num_timesteps", "n_stabilization_phases", "critic_updates_online", "critic_updates_stabilization",
+                "actor_updates", "total_gradient_steps")  # fmt: skip
+    for key in counters:
+        out[f"{case}/counter/{key}"] = np.array(getattr(model, key))
+    for i, stats in enumerate(phases):
+        for key, value in stats.items():
+            out[f"{case}/phase{i}/{key}"] = np.array(value if not math.isnan(value) else np.nan)
+    return out
+
+
+def record() -> None:
+    arrays: dict[str, np.ndarray] = {"platform": np.array(platform())}
+    for case in CASES:
+        arrays.update(run(case))
+    REFERENCE.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(REFERENCE, **arrays)
+    print(f"wrote {REFERENCE} ({len(arrays)} arrays; {arrays['platform']})")
+
+
+if __name__ == "__main__":
+    record()
