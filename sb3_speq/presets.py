@@ -50,8 +50,8 @@ class Preset:
         ``False`` keeps SB3's ``-dim(A)``
     :param exploration_noise: explore with the deterministic mean plus ``N(0, noise)`` in the
         normalised action space, clipped (``exploration="mean"``), instead of SAC's sampling
-    :param scaled_kwargs: constructor arguments in updates, given at scale 1 and shrunk with
-        ``scale`` like F and N
+    :param early_stopping: the ``early_stopping`` fields counted in updates, given at scale 1 and
+        shrunk with ``scale`` like F and N (``None``: phases of exactly N updates)
     """
 
     name: str
@@ -62,7 +62,7 @@ class Preset:
     env_dropout: bool = False
     env_target_entropy: bool = True
     exploration_noise: float | None = None
-    scaled_kwargs: dict[str, int] = field(default_factory=dict)
+    early_stopping: dict[str, int] | None = None
 
 
 def _droq(utd: int, name: str | None = None) -> Preset:
@@ -93,7 +93,7 @@ PRESETS: dict[str, Preset] = {
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
         Preset("speq_adaptive", "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
                "speq", env_dropout=True,
-               scaled_kwargs={"stabilization_patience": 10_000, "stabilization_check_freq": 1_000}),
+               early_stopping={"patience": 10_000, "check_freq": 1_000}),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
         Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq",
                {"n_target_critics": 2}, _REDQ),
@@ -120,7 +120,8 @@ def make_model(
     :param env: the environment or its id
     :param env_id: id used to look up ``ENV_SETTINGS`` when ``env`` is an object
     :param scale: shrinks random steps, F and N together (CPU-sized runs)
-    :param overrides: constructor arguments that win over the preset's
+    :param overrides: constructor arguments that win over the preset's; a ``policy_kwargs`` or
+        ``early_stopping`` dict is merged into the preset's
     :return: an SB3 ``SAC`` or a ``SPEQ``
     """
     if preset not in PRESETS:
@@ -139,10 +140,13 @@ def make_model(
         kwargs["stabilization_freq"] = max(int(10_000 * scale), 1)
         kwargs["stabilization_steps"] = max(int(75_000 * scale), 1)
     kwargs.update(spec.kwargs)
-    kwargs.update({k: max(int(v * scale), 1) for k, v in spec.scaled_kwargs.items()})
+    if spec.early_stopping is not None:
+        stopping = {k: max(int(v * scale), 1) for k, v in spec.early_stopping.items()}
+        override = overrides.pop("early_stopping", {})
+        kwargs["early_stopping"] = {**stopping, **override} if isinstance(override, dict) else override
     if spec.exploration_noise is not None:
         kwargs["exploration"] = "mean"
-    if policy_kwargs:
+    if policy_kwargs and isinstance(overrides.get("policy_kwargs", {}), dict):
         kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
     kwargs.update(overrides)
     if spec.algo == "sac":

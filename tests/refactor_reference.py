@@ -24,7 +24,7 @@ TIMING_KEYS = ("seconds", "val_seconds")
 #: the two runs: Pendulum-v1, 2,000 env steps, phases at 1,000 and 2,000, with and without early stopping
 CASES: dict[str, dict[str, Any]] = {
     "fixed_n": {},
-    "early_stopping": {"stabilization_patience": 60, "stabilization_check_freq": 20, "stabilization_min_steps": 40},
+    "early_stopping": {"early_stopping": {"patience": 60, "check_freq": 20, "min_steps": 40}},
 }
 
 

@@ -15,9 +15,10 @@ from sb3_speq.speq.early_stopping import PhaseValidation
 from tests.conftest import tiny_kwargs
 
 
-def adaptive(**overrides: object) -> SPEQ:
-    settings = {"stabilization_freq": 0, "stabilization_patience": 300, "stabilization_check_freq": 100, **overrides}
-    kwargs = tiny_kwargs(**settings)
+def adaptive(stopping: dict | None = None, **overrides: object) -> SPEQ:
+    """A model with 400 env steps in its buffer whose phases stop early (``stopping``: its early-stopping fields)."""
+    settings = {"stabilization_freq": 0, "early_stopping": {"patience": 300, "check_freq": 100, **(stopping or {})}}
+    kwargs = tiny_kwargs(**settings, **overrides)
     model = SPEQ("MlpPolicy", "Pendulum-v1", **kwargs)
     model.learn(400)
     return model
@@ -43,7 +44,7 @@ def scripted(monkeypatch: pytest.MonkeyPatch, values: list[float]) -> list[int]:
 
 @pytest.mark.parametrize("impl", ["fast", "reference"])
 def test_validation_set_is_held_out_of_every_training_batch(impl: str, monkeypatch: pytest.MonkeyPatch) -> None:
-    model = adaptive(stabilization_impl=impl, stabilization_val_fraction=0.5)
+    model = adaptive({"val_fraction": 0.5}, stabilization_impl=impl)
     drawn: list[np.ndarray] = []
     if impl == "fast":
         original = stabilization.FastStabilization.sample_indices
@@ -82,13 +83,9 @@ def test_validation_set_is_held_out_of_every_training_batch(impl: str, monkeypat
 
 def test_metric_is_deterministic_between_checks() -> None:
     for metric in ("td", "policy"):
-        model = adaptive(
-            stabilization_metric=metric,
-            stabilization_restore_best=False,
-            policy_kwargs={"net_arch": [32], "dropout_rate": 0.3},
-        )
+        model = adaptive({"metric": metric, "restore_best": False}, policy_kwargs={"net_arch": [32], "dropout_rate": 0.3})
         model.policy.set_training_mode(True)  # as in a phase: dropout on, yet the metric runs without it
-        validation = PhaseValidation(model, model.early_stopping)
+        validation = PhaseValidation(model, model.early_stopping, 10_000)
         first = validation.metric()
         assert validation.metric() == first
         assert model.critic.training  # modes restored
@@ -112,7 +109,7 @@ def test_a_plateau_stops_the_phase_at_the_expected_update(monkeypatch: pytest.Mo
 def test_min_steps_is_a_warm_up(monkeypatch: pytest.MonkeyPatch) -> None:
     # the metric is lowest before the first update, then rises and falls (as the held-out TD error of
     # a Hopper phase does); the checks of the warm-up (0 and 100) are recorded but cannot be the best
-    model = adaptive(stabilization_min_steps=200)
+    model = adaptive({"min_steps": 200})
     steps = scripted(monkeypatch, [1.0, 5.0, 4.0, 3.0, 3.0, 3.0, 3.0, 2.0])
     stats = model.stabilize(2_000)
     assert steps == [0, 100, 200, 300, 400, 500, 600]
@@ -126,7 +123,7 @@ def test_min_steps_is_a_warm_up(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_a_phase_that_ends_within_the_warm_up(capsys: pytest.CaptureFixture[str]) -> None:
-    model = adaptive(stabilization_min_steps=1_000, verbose=1)
+    model = adaptive({"min_steps": 1_000}, verbose=1)
     stats = model.stabilize(250)  # by hand, shorter than the warm-up: no check counts, nothing restored
     assert stats["updates"] == 250 and stats["stopped_early"] == 0.0
     assert np.isnan(stats["val_best"]) and np.isnan(stats["val_best_step"]) and stats["val_checks"] == 4
@@ -135,7 +132,7 @@ def test_a_phase_that_ends_within_the_warm_up(capsys: pytest.CaptureFixture[str]
 
 
 def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
-    model = adaptive(stabilization_min_delta=0.01)
+    model = adaptive({"min_delta": 0.01})
     scripted(monkeypatch, [100.0 * 0.9**k for k in range(30)])
     stats = model.stabilize(1_050)
     assert stats["updates"] == 1_050 and stats["stopped_early"] == 0.0
@@ -145,10 +142,10 @@ def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_improvement_is_sign_safe(monkeypatch: pytest.MonkeyPatch) -> None:
     # policy losses are negative: -100 -> -99.95 is worse, though below 0.999 * best; -100 -> -101 is better
-    model = adaptive(stabilization_min_delta=1e-3, stabilization_metric="policy")
+    model = adaptive({"min_delta": 1e-3, "metric": "policy"})
     scripted(monkeypatch, [-100.0, -99.95, -99.95, -99.95, -99.95])
     assert model.stabilize(2_000)["updates"] == 300
-    model2 = adaptive(stabilization_min_delta=1e-3, stabilization_metric="policy")
+    model2 = adaptive({"min_delta": 1e-3, "metric": "policy"})
     scripted(monkeypatch, [-100.0, -101.0, -102.0, -103.0, -104.0, -105.0])
     assert model2.stabilize(500)["stopped_early"] == 0.0
 
@@ -173,7 +170,7 @@ def test_restoring_the_best_critics_restores_them_exactly(monkeypatch: pytest.Mo
 
 
 def test_early_stopping_on_the_compiled_path() -> None:
-    model = adaptive(stabilization_compile=True, stabilization_patience=200)
+    model = adaptive({"patience": 200}, stabilization_compile=True)
     stats = model.stabilize(3_000)
     assert stats["compiled"] == 1.0
     assert stats["updates"] <= 3_000 and stats["val_checks"] >= 3
@@ -181,7 +178,7 @@ def test_early_stopping_on_the_compiled_path() -> None:
 
 
 def test_settings_survive_save_and_load(tmp_path: Path) -> None:
-    model = adaptive(stabilization_min_delta=0.02, stabilization_metric="policy", stabilization_restore_best=False)
+    model = adaptive({"min_delta": 0.02, "metric": "policy", "restore_best": False})
     model.save(tmp_path / "adaptive")
     loaded = SPEQ.load(tmp_path / "adaptive")
     assert loaded.early_stopping == model.early_stopping
@@ -191,22 +188,31 @@ def test_settings_survive_save_and_load(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("overrides", "message"),
     [
-        ({"stabilization_patience": 0}, r"stabilization_patience must be an integer >= 1, got 0"),
-        ({"stabilization_check_freq": 0}, r"stabilization_check_freq must be an integer >= 1, got 0"),
-        ({"stabilization_min_steps": -1}, r"stabilization_min_steps must be an integer >= 0, got -1"),
-        ({"stabilization_min_delta": -0.1}, r"stabilization_min_delta must be a number >= 0, got -0.1"),
-        ({"stabilization_metric": "loss"}, r"stabilization_metric must be one of \('td', 'policy'\), got 'loss'"),
-        ({"stabilization_val_fraction": 0.0}, r"stabilization_val_fraction must be in \(0, 0.5\], got 0.0"),
-        ({"stabilization_restore_best": 1}, r"stabilization_restore_best must be True or False, got 1"),
+        ({"patience": 0}, r"early_stopping.patience must be an integer >= 1, got 0"),
+        ({"patience": -5}, r"early_stopping.patience must be an integer >= 1, got -5"),
+        ({"patience": 10, "check_freq": 0}, r"early_stopping.check_freq must be an integer >= 1, got 0"),
+        ({"patience": 10, "min_steps": -1}, r"early_stopping.min_steps must be an integer >= 0, got -1"),
+        ({"patience": 10, "min_delta": -0.1}, r"early_stopping.min_delta must be a number >= 0, got -0.1"),
+        ({"patience": 10, "metric": "bogus"}, r"early_stopping.metric must be one of \('td', 'policy'\), got 'bogus'"),
+        ({"patience": 10, "val_fraction": 0.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 0.0"),
+        ({"patience": 10, "val_fraction": 5.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 5.0"),
+        ({"patience": 10, "restore_best": "no"}, r"early_stopping.restore_best must be one of \(True, False\), got 'no'"),
+        ({"patience": 10, "restore_best": 1}, r"early_stopping.restore_best must be one of \(True, False\), got 1"),
+        ({"check_freq": 10}, r"early_stopping needs a patience"),
+        ({"patience": 10, "warmup": 5}, r"early_stopping: unknown field\(s\) \['warmup'\]"),
     ],
 )
-def test_bad_settings(overrides: dict, message: str) -> None:
+def test_bad_settings(overrides: dict, message: str, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=message):
-        SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(**overrides))
+        SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(early_stopping=overrides))
+    # the same checks, with the same errors, for what load() overrides (RL Zoo's -i with -params)
+    SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs()).save(tmp_path / "model")
+    with pytest.raises(ValueError, match=message):
+        SPEQ.load(tmp_path / "model", early_stopping=overrides)
 
 
 def test_validation_floor_and_cap() -> None:
     assert early_stopping.VALIDATION_MIN == 1_280 and early_stopping.VALIDATION_MAX == 20_000
     model = adaptive()
-    validation = PhaseValidation(model, model.early_stopping)
+    validation = PhaseValidation(model, model.early_stopping, 10_000)
     assert len(validation.positions) == 200  # the floor, capped at half of the 400 filled positions

@@ -7,14 +7,15 @@ validation signal. This module does that with a sign-safe improvement test, a de
 and an option to restore the best critics:
 
 - **Validation set.** Drawn fresh at the start of each phase, uniformly without replacement from the
-  buffer's filled positions (every env's transition at a drawn position), ``fraction`` of them
-  between a floor and a cap. The phase's training batches never contain it; it stays in the buffer,
+  positions SB3's sampler draws (every env's transition at a drawn position), ``val_fraction`` of
+  the transitions between a floor and a cap. The phase's training batches never contain it; it stays in the buffer,
   so online training afterwards sees every transition.
 - **Metric.** With dropout off (eval mode) in the online and target critics, and the next actions
   (for ``"td"``) or the policy's actions (for ``"policy"``) drawn once per phase from the frozen
   policy, so that two checks differ only because the critics changed:
-  ``"td"`` is the critic loss (:func:`~sb3_speq.speq.losses.critic_loss`) against the usual soft
-  TD target; ``"policy"`` is the actor loss ``alpha log pi(a|s) - mean_i Q_i(s, a)`` the authors use.
+  ``"td"`` is the critic loss (:func:`~sb3_speq.speq.losses.critic_loss`) against the soft TD
+  target the phase trains on (n-step with ``n_steps > 1``); ``"policy"`` is the actor loss
+  ``alpha log pi(a|s) - mean_i Q_i(s, a)`` the authors use.
 - **Stopping.** Checked every ``check_freq`` updates: an improvement is
   ``best - value > min_delta * |best|`` (safe for negative values, unlike ``value < 0.999 best``);
   the phase stops after ``patience`` updates without one, or at N. The first ``min_steps`` updates
@@ -28,8 +29,8 @@ import math
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -37,6 +38,8 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 
 from sb3_speq.speq import losses
+from sb3_speq.speq.checks import check_choice, check_number
+from sb3_speq.speq.losses import NonFiniteLossError
 
 if TYPE_CHECKING:
     from sb3_speq.speq.speq import SPEQ
@@ -50,21 +53,26 @@ VALIDATION_MAX = 20_000
 _CHUNK = 8_192
 
 
-@dataclass
+@dataclass(frozen=True)
 class EarlyStopping:
     """
-    When to stop a phase early; the settings of :class:`~sb3_speq.SPEQ` named
-    ``stabilization_*`` (see there).
+    Adaptive stabilization (not in the paper): stop a phase once its held-out validation metric
+    has not improved for ``patience`` updates; the paper's N (``stabilization_steps``) stays the
+    maximum. Pass it, or a dict of its fields, as ``SPEQ(..., early_stopping=...)``.
 
     :param patience: stop after this many updates without improvement
-    :param check_freq: updates between two checks of the validation metric (the paper's N stays
-        the maximum)
-    :param min_steps: a warm-up: no stop before this many updates, and no check before them
-        counts as the best
-    :param min_delta: relative improvement that counts: ``best - value > min_delta * |best|``
-    :param metric: ``"td"`` or ``"policy"``
-    :param fraction: share of the buffer held out for validation
-    :param restore_best: restore the critics and targets of the best check when the phase ends
+    :param check_freq: updates between two checks of the validation metric
+    :param min_steps: a warm-up of this many updates at the start of each phase: no early stop
+        before it ends, and no check within it counts as the best (so restoring the best critics
+        keeps at least these updates)
+    :param min_delta: the relative improvement that counts: ``best - value > min_delta * |best|``
+    :param metric: ``"td"`` (the online critics' TD error on the validation set against the
+        phase's own target, n-step included) or ``"policy"`` (the validation policy loss, as the
+        authors' code)
+    :param val_fraction: share of the buffer's transitions held out as the phase's validation set
+        (at least 1,280 and at most 20,000 transitions, at most half the buffer)
+    :param restore_best: restore the critics and targets of the best check when a phase ends
+        (early or at N)
     """
 
     patience: int
@@ -72,8 +80,35 @@ class EarlyStopping:
     min_steps: int = 0
     min_delta: float = 0.0
     metric: str = "td"
-    fraction: float = 0.05
+    val_fraction: float = 0.05
     restore_best: bool = True
+
+    def __post_init__(self) -> None:
+        check_number("early_stopping.patience", self.patience, 1, integer=True)
+        check_number("early_stopping.check_freq", self.check_freq, 1, integer=True)
+        check_number("early_stopping.min_steps", self.min_steps, 0, integer=True)
+        check_number("early_stopping.min_delta", self.min_delta, 0)
+        check_number("early_stopping.val_fraction", self.val_fraction, 0, 0.5, open_low=True)
+        check_choice("early_stopping.metric", self.metric, METRICS)
+        check_choice("early_stopping.restore_best", self.restore_best, (True, False))
+
+    @classmethod
+    def parse(cls, value: EarlyStopping | dict[str, Any] | None) -> EarlyStopping | None:
+        """
+        The settings from what a user passes: ``None`` (phases of exactly N updates, the paper), an
+        :class:`EarlyStopping`, or a dict of its fields (from YAML, RL Zoo's ``-params`` or a
+        ``reproduce.py --set``).
+        """
+        if value is None or isinstance(value, cls):
+            return value
+        if not isinstance(value, dict):
+            raise ValueError(f"early_stopping must be None, an EarlyStopping or a dict of its fields, got {value!r}")
+        unknown = sorted(set(value) - {f.name for f in fields(cls)})
+        if unknown:
+            raise ValueError(f"early_stopping: unknown field(s) {unknown}; the fields are {[f.name for f in fields(cls)]}")
+        if "patience" not in value:
+            raise ValueError(f"early_stopping needs a patience, got {value!r}")
+        return cls(**value)
 
 
 @dataclass
@@ -84,11 +119,12 @@ class PhaseValidation:
 
     :param model: the SPEQ model at the start of the phase
     :param settings: the early-stopping settings
-    :param rng: where the positions are drawn from (numpy's global generator by default)
+    :param max_updates: the most updates the phase can make (N)
     """
 
     model: SPEQ
     settings: EarlyStopping
+    max_updates: int
     positions: np.ndarray = field(init=False)
     curve: list[tuple[int, float]] = field(default_factory=list)
     best: float = math.inf
@@ -112,18 +148,20 @@ class PhaseValidation:
 
     def _draw(self) -> None:
         buffer = self.model.replay_buffer
-        if not isinstance(buffer, ReplayBuffer | DictReplayBuffer) or type(buffer).__name__ == "HerReplayBuffer":
-            raise ValueError(
-                f"stabilization_patience: early stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out "
-                f"a validation set, got {type(buffer).__name__}"
-            )
+        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
         filled = buffer.buffer_size if buffer.full else buffer.pos
-        size = min(max(int(self.settings.fraction * filled), VALIDATION_MIN), VALIDATION_MAX, filled // 2)
+        drawable = np.arange(filled)
+        if buffer.full and buffer.optimize_memory_usage:  # SB3 never samples pos: its next observation is overwritten
+            drawable = np.delete(drawable, buffer.pos)
+        # the floor, the cap and the fraction count transitions, n_envs per position
+        n_envs = buffer.n_envs
+        size = min(max(int(self.settings.val_fraction * len(drawable)), -(-VALIDATION_MIN // n_envs)),
+                   VALIDATION_MAX // n_envs, len(drawable) // 2)  # fmt: skip
         if size < 1:
-            raise RuntimeError(f"early stopping needs at least 2 filled buffer positions, got {filled}")
-        self.positions = np.sort(np.random.choice(filled, size=size, replace=False))
+            raise RuntimeError(f"early stopping needs at least 2 filled buffer positions, got {len(drawable)}")
+        self.positions = np.sort(np.random.choice(drawable, size=size, replace=False))
         #: positions the phase may train on: the complement of the validation set
-        self.train_positions = np.setdiff1d(np.arange(filled), self.positions, assume_unique=True)
+        self.train_positions = np.setdiff1d(drawable, self.positions, assume_unique=True)
         self._data = self._gather(buffer)
 
     @th.no_grad()
@@ -140,19 +178,27 @@ class PhaseValidation:
                 out = array[pos, env]
             return vec_normalize.normalize_obs(out) if normalize and vec_normalize is not None else out  # type: ignore[arg-type]
 
-        rewards = buffer.rewards[pos, env].reshape(-1, 1)
-        if vec_normalize is not None:
-            rewards = vec_normalize.normalize_reward(rewards)
-        discounts = model.gamma * (1.0 - buffer.dones[pos, env] * (1.0 - buffer.timeouts[pos, env]))
-        obs_all = take(buffer.observations, True)
-        if getattr(buffer, "optimize_memory_usage", False):  # the next observation is the next position's
-            next_all = buffer.observations[(pos + 1) % buffer.buffer_size, env]  # type: ignore[call-overload,index]
-            if vec_normalize is not None:
-                next_all = vec_normalize.normalize_obs(next_all)
+        if getattr(buffer, "n_steps", 1) > 1:  # n-step returns: the targets the phase trains on (SB3's own sampler)
+            rng = np.random.get_state()  # its draw of one env per position must not shift the run's stream
+            samples = buffer._get_samples(self.positions, env=vec_normalize)
+            np.random.set_state(rng)
+            obs_all, next_all = samples.observations.cpu().numpy(), samples.next_observations.cpu().numpy()  # type: ignore[union-attr]
+            buffer_actions, rewards = samples.actions.cpu().numpy(), samples.rewards.cpu().numpy()
+            discounts = (samples.discounts * (1 - samples.dones)).cpu().numpy()  # type: ignore[operator]
         else:
-            next_all = take(buffer.next_observations, True)
+            buffer_actions, rewards = buffer.actions[pos, env], buffer.rewards[pos, env].reshape(-1, 1)
+            if vec_normalize is not None:
+                rewards = vec_normalize.normalize_reward(rewards)
+            discounts = model.gamma * (1.0 - buffer.dones[pos, env] * (1.0 - buffer.timeouts[pos, env]))
+            obs_all = take(buffer.observations, True)
+            if buffer.optimize_memory_usage:  # the next observation is the next position's
+                next_all = buffer.observations[(pos + 1) % buffer.buffer_size, env]  # type: ignore[call-overload,index]
+                if vec_normalize is not None:
+                    next_all = vec_normalize.normalize_obs(next_all)
+            else:
+                next_all = take(buffer.next_observations, True)
         chunks = []
-        for start in range(0, len(pos), _CHUNK):
+        for start in range(0, len(rewards), _CHUNK):
             part = slice(start, start + _CHUNK)
 
             def cut(array: np.ndarray | dict[str, np.ndarray], part: slice = part) -> th.Tensor | dict[str, th.Tensor]:
@@ -167,7 +213,7 @@ class PhaseValidation:
                 {
                     "obs": obs,
                     "next_obs": next_obs,
-                    "buffer_actions": th.as_tensor(buffer.actions[pos[part], env[part]], device=model.device).float(),
+                    "buffer_actions": th.as_tensor(buffer_actions[part], device=model.device).float(),
                     "rewards": th.as_tensor(rewards[part], device=model.device).float(),
                     "discounts": th.as_tensor(discounts[part], device=model.device).float().reshape(-1, 1),
                     "next_actions": next_actions,
@@ -214,6 +260,12 @@ class PhaseValidation:
         """
         with self._timed():
             value = self.metric()
+        if not math.isfinite(value):
+            raise NonFiniteLossError(
+                f"held-out validation {self.settings.metric} is {value} in stabilization phase "
+                f"{self.model.n_stabilization_phases + 1} after {step} updates; training stopped (a non-finite reward "
+                "or observation in the buffer?)"
+            )
         self.curve.append((step, value))
         s = self.settings
         # a warm-up: before min_steps the curve is recorded, but no check can become the best (so
@@ -224,7 +276,7 @@ class PhaseValidation:
             if s.restore_best:
                 with self._timed():
                     self._best_state = [p.detach().clone() for p in self._params()]
-        if eligible and step - self.best_step >= s.patience:
+        if eligible and step - self.best_step >= s.patience and step < self.max_updates:
             self.stop_reason = "plateau"
             return True
         return False

@@ -8,6 +8,10 @@ import torch as th
 TANH_EPS = 1e-6
 
 
+class NonFiniteLossError(RuntimeError):
+    """A critic loss (or the held-out validation metric) became NaN or infinite; training stopped before stepping on it."""
+
+
 class NonFiniteLoss(Exception):
     """Raised by an update, before its optimizer step, when its loss is NaN or infinite."""
 

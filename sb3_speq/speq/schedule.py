@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import warnings
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 from stable_baselines3.common.callbacks import BaseCallback
@@ -11,25 +11,56 @@ if TYPE_CHECKING:
     from sb3_speq.speq.speq import SPEQ
 
 
+def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: int = 1) -> int:
+    """
+    The phases the schedule owes after ``num_timesteps`` env steps: one per multiple ``k F`` of
+    ``freq`` (the paper's F) with ``learning_starts <= k F <= num_timesteps``.
+
+    The schedule is this function of what is saved with the model, so a model saved at any moment,
+    by any callback, resumes to the phases of the uninterrupted run.
+
+    :param num_timesteps: env steps so far (summed over envs)
+    :param freq: F (0: no phases)
+    :param learning_starts: no phase before this many env steps
+    :param n_updates: N (0: no phases)
+    """
+    if freq <= 0 or n_updates <= 0 or num_timesteps < max(learning_starts, freq):
+        return 0
+    first = max(-(-learning_starts // freq), 1)
+    return max(num_timesteps // freq - first + 1, 0)
+
+
+def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
+    """
+    Every callback in SB3's callback tree: ``CallbackList`` members, the child of an
+    ``EventCallback`` (``EveryNTimesteps``, ``EvalCallback(callback_after_eval=...)``) and
+    ``EvalCallback``'s ``callback_on_new_best``, depth first.
+    """
+    if callback is None:
+        return
+    yield callback
+    for child in getattr(callback, "callbacks", None) or ():
+        yield from find_callbacks(child)
+    for name in ("callback", "callback_on_new_best"):
+        child = getattr(callback, name, None)
+        if isinstance(child, BaseCallback):
+            yield from find_callbacks(child)
+
+
 class StabilizationCallback(BaseCallback):
     """
-    Runs ``model.stabilize(model.stabilization_steps)`` each time ``num_timesteps`` crosses a
-    multiple ``k F`` of ``model.stabilization_freq`` (the paper's F) with ``k F >= learning_starts``.
-    Every multiple crossed counts, so one step of many envs that crosses two runs two phases.
+    Hears about each stabilization phase that ``learn()`` runs; subclass it and override
+    :meth:`on_phase_end` to evaluate, log or checkpoint the model as each phase left it.
 
-    The crossing is noticed in ``on_step``, which SB3 calls before the step's transition is stored;
-    the phase itself runs at the end of the rollout, after the transition is in the buffer and before
-    the online update, which is the order of the authors' code (store, stabilize, update). The schedule
-    is a function of ``num_timesteps`` alone, so it continues across ``save``/``load`` and
-    ``learn(..., reset_num_timesteps=False)`` and is correct for ``n_envs > 1``. Phases due but not
-    run yet are counted in ``model.pending_stabilization_phases``, which is saved with the model: when
-    a callback stops training at a phase boundary (SB3 then skips the end of the rollout), the phase
-    runs at the start of the next ``learn(..., reset_num_timesteps=False)``.
+    The schedule itself belongs to the model (:func:`phases_due`): a phase runs each time
+    ``num_timesteps`` crosses a multiple ``k F`` of ``model.stabilization_freq`` with
+    ``k F >= learning_starts``, after that step's transition is stored and before its online update
+    (the order of the authors' code: store, stabilize, update). Pass instances anywhere in the
+    callback tree (alone, in a ``CallbackList``, inside an ``EventCallback``); each one gets
+    :meth:`on_phase_end` once per phase, and none of them changes when phases run.
 
-    ``SPEQ.learn`` adds this callback itself unless ``callback`` already holds one, so pass an
-    instance (a subclass overriding :meth:`on_phase_end`, say) to act after each phase.
-
-    :param progress_bar: show a progress bar for the updates of each phase
+    :param progress_bar: show a progress bar for the updates of each phase (``learn(progress_bar=True)``
+        shows them too)
     :param verbose: verbosity level (the model's verbosity also prints one line per phase)
     """
 
@@ -38,46 +69,13 @@ class StabilizationCallback(BaseCallback):
     def __init__(self, progress_bar: bool = False, verbose: int = 0):
         super().__init__(verbose)
         self.progress_bar = progress_bar
-        self._last_boundary = 0
-
-    def _on_training_start(self) -> None:
-        freq = self.model.stabilization_freq
-        self._last_boundary = self.model.num_timesteps // freq if freq > 0 else 0
-        # a phase that a callback stopped training before (SB3 then skips the rollout's end) runs now,
-        # on the buffer it would have run on: the count is saved with the model
-        if self.model.pending_stabilization_phases > 0:
-            buffer = self.model.replay_buffer
-            if buffer is None or buffer.size() == 0:
-                warnings.warn(
-                    f"SPEQ: {self.model.pending_stabilization_phases} pending stabilization phase(s) dropped: the "
-                    "replay buffer is empty (load it with load_replay_buffer() before learn() to run them)"
-                )
-                self.model.pending_stabilization_phases = 0
-            self._run_pending()
 
     def _on_step(self) -> bool:
-        freq = self.model.stabilization_freq
-        boundary = self.model.num_timesteps // freq if freq > 0 else 0
-        if boundary > self._last_boundary and self.model.stabilization_steps > 0:
-            # every multiple of F crossed counts, however many one step of n_envs crossed
-            first = max(self._last_boundary + 1, -(-self.model.learning_starts // freq))
-            self.model.pending_stabilization_phases += max(boundary - first + 1, 0)
-        self._last_boundary = max(boundary, self._last_boundary)
         return True
-
-    def _on_rollout_end(self) -> None:
-        self._run_pending()
-
-    def _run_pending(self) -> None:
-        while self.model.pending_stabilization_phases > 0:
-            stats = self.model.stabilize(self.model.stabilization_steps, progress_bar=self.progress_bar)
-            self.model.pending_stabilization_phases -= 1
-            self.on_phase_end(stats)
 
     def on_phase_end(self, stats: dict[str, float]) -> None:
         """
-        Called right after each phase, before the online update of that env step; override it to
-        evaluate, log or checkpoint the model as the phase left it.
+        Called right after each phase, before the online update of that env step.
 
         :param stats: what :meth:`SPEQ.stabilize` returned
         """

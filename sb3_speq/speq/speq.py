@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import math
-import sys
-import time
+import inspect
+import warnings
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -12,39 +12,57 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import maybe_make_env
-from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback, ConvertCallback
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq import losses
-from sb3_speq.speq.early_stopping import METRICS, EarlyStopping, PhaseValidation
-from sb3_speq.speq.losses import NonFiniteLoss, target_subset, td_target
+from sb3_speq.speq.checks import check_choice, check_number
+from sb3_speq.speq.early_stopping import EarlyStopping
+from sb3_speq.speq.losses import NonFiniteLossError, target_subset, td_target
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
-from sb3_speq.speq.schedule import StabilizationCallback
-from sb3_speq.speq.stabilization import FastStabilization, fast_path_unsupported, reference_update
+from sb3_speq.speq.schedule import StabilizationCallback, find_callbacks, phases_due
+from sb3_speq.speq.stabilization import Phase, record_phase
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
-#: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
-COMPILE_MIN_UPDATES = 10_000
 
-STABILIZATION_IMPLS = ("fast", "reference")
-EXPLORATIONS = ("sample", "mean")
-STABILIZATION_UPDATES = ("critic", "critic_actor", "actor")
-ACTOR_Q_REDUCTIONS = ("mean", "min")
+#: SPEQ's integer arguments and their minimum, and its arguments with a fixed set of values: checked
+#: by ``SPEQ()`` and again by ``SPEQ.load()`` after its overrides
+INTEGERS = {"stabilization_freq": 0, "stabilization_steps": 0, "policy_delay": 1, "sample_reuse": 1, "batch_size": 1,
+            "learning_starts": 0}  # fmt: skip
+CHOICES: dict[str, tuple[Any, ...]] = {
+    "stabilization_impl": ("fast", "reference"),
+    "stabilization_compile": (True, False, "auto"),
+    "stabilization_updates": ("critic", "critic_actor", "actor"),
+    "actor_q_reduction": ("mean", "min"),
+    "exploration": ("sample", "mean"),
+}
 
 
-class NonFiniteLossError(RuntimeError):
-    """A critic loss became NaN or infinite; training stopped before stepping on it."""
-
-
-def _check_int(name: str, value: Any, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+def check_settings(values: dict[str, Any]) -> None:
+    """
+    Check SPEQ's settings (the constructor's arguments, or a loaded model's attributes); raise
+    ``ValueError`` naming the first bad one and its value.
+    """
+    for name, low in INTEGERS.items():
+        check_number(name, values[name], low, integer=True)
+    for name, choices in CHOICES.items():
+        check_choice(name, values[name], choices)
+    check_number("tau", values["tau"], 0.0, 1.0)
+    if values["n_target_critics"] is not None:
+        n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
+        check_number("n_target_critics", values["n_target_critics"], 1, n_critics, integer=True)
+    if EarlyStopping.parse(values["early_stopping"]) is not None:
+        buffer_class = values["replay_buffer_class"] or ReplayBuffer
+        if not issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) or buffer_class.__name__ == "HerReplayBuffer":
+            raise ValueError(
+                f"early_stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out a validation set, "
+                f"got replay_buffer_class={buffer_class.__name__}"
+            )
 
 
 class SPEQ(SAC):
@@ -116,22 +134,11 @@ class SPEQ(SAC):
         and DroQ's code) or ``"min"`` (SB3 SAC)
     :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
         target critics, resampled every update (``None``: all critics, as in SAC and SPEQ)
-    :param stabilization_patience: adaptive stabilization (not in the paper; ``None``, the default,
-        runs N updates per phase as the paper does): stop a phase once its held-out validation
-        metric has not improved for this many updates; ``stabilization_steps`` (N) stays the
-        maximum. See :mod:`sb3_speq.speq.early_stopping` and docs/adaptive.md
-    :param stabilization_check_freq: updates between two checks of the validation metric
-    :param stabilization_min_steps: a warm-up of this many updates at the start of each phase: no
-        early stop before it ends, and no check within it counts as the best (so restoring the best
-        critics keeps at least these updates)
-    :param stabilization_min_delta: the relative improvement that counts:
-        ``best - value > min_delta * |best|``
-    :param stabilization_metric: ``"td"`` (the online critics' TD error on the validation set
-        against the usual target) or ``"policy"`` (the validation policy loss, as the authors' code)
-    :param stabilization_val_fraction: share of the buffer held out as the phase's validation set
-        (at least 1,280 and at most 20,000 transitions, at most half the buffer)
-    :param stabilization_restore_best: restore the critics and targets of the best check when a
-        phase ends (early or at N)
+    :param early_stopping: adaptive stabilization (not in the paper; ``None``, the default, runs N
+        updates per phase as the paper does): an :class:`~sb3_speq.speq.early_stopping.EarlyStopping`
+        or a dict of its fields, e.g. ``dict(patience=10_000)``: stop a phase once its held-out
+        validation metric has not improved for ``patience`` updates; N stays the maximum. See
+        docs/adaptive.md
     :param exploration: how actions are chosen after ``learning_starts``: ``"sample"`` (SAC's
         sampling from the policy, the paper) or ``"mean"`` (the deterministic mean plus
         ``action_noise``, clipped; the SMR reference code's exploration with
@@ -152,6 +159,9 @@ class SPEQ(SAC):
         "MultiInputPolicy": MultiInputPolicy,
     }
     policy: SPEQPolicy
+    early_stopping: EarlyStopping | None
+    #: the StabilizationCallbacks of the current learn(), told about each phase
+    _phase_listeners: list[StabilizationCallback]
 
     def __init__(
         self,
@@ -186,13 +196,7 @@ class SPEQ(SAC):
         actor_q_reduction: str = "mean",
         n_target_critics: int | None = None,
         exploration: str = "sample",
-        stabilization_patience: int | None = None,
-        stabilization_check_freq: int = 1_000,
-        stabilization_min_steps: int = 0,
-        stabilization_min_delta: float = 0.0,
-        stabilization_metric: str = "td",
-        stabilization_val_fraction: float = 0.05,
-        stabilization_restore_best: bool = True,
+        early_stopping: EarlyStopping | dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
@@ -201,85 +205,25 @@ class SPEQ(SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        _check_int("stabilization_freq", stabilization_freq, 0)
-        _check_int("stabilization_steps", stabilization_steps, 0)
-        _check_int("policy_delay", policy_delay, 1)
-        _check_int("sample_reuse", sample_reuse, 1)
-        if stabilization_updates not in STABILIZATION_UPDATES:
-            raise ValueError(f"stabilization_updates must be one of {STABILIZATION_UPDATES}, got {stabilization_updates!r}")
-        _check_int("batch_size", batch_size, 1)
-        _check_int("learning_starts", learning_starts, 0)
-        if stabilization_impl not in STABILIZATION_IMPLS:
-            raise ValueError(f"stabilization_impl must be one of {STABILIZATION_IMPLS}, got {stabilization_impl!r}")
-        if stabilization_compile not in (True, False, "auto"):
-            raise ValueError(f"stabilization_compile must be True, False or 'auto', got {stabilization_compile!r}")
-        if actor_q_reduction not in ACTOR_Q_REDUCTIONS:
-            raise ValueError(f"actor_q_reduction must be one of {ACTOR_Q_REDUCTIONS}, got {actor_q_reduction!r}")
-        if n_target_critics is not None:
-            _check_int("n_target_critics", n_target_critics, 1)
-            n_critics = (policy_kwargs or {}).get("n_critics", 2)
-            if n_target_critics > n_critics:
-                raise ValueError(
-                    f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {n_target_critics}"
-                )
-        dropout_rate = (policy_kwargs or {}).get("dropout_rate", 0.01)
-        if not isinstance(dropout_rate, float | int) or not 0.0 <= dropout_rate < 1.0:
-            raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
-        if isinstance(tau, bool) or not isinstance(tau, float | int) or not 0.0 <= tau <= 1.0:
-            raise ValueError(f"tau must be a number in [0, 1], got {tau!r}")
-        if stabilization_patience is not None:
-            _check_int("stabilization_patience", stabilization_patience, 1)
-        _check_int("stabilization_check_freq", stabilization_check_freq, 1)
-        _check_int("stabilization_min_steps", stabilization_min_steps, 0)
-        if (
-            isinstance(stabilization_min_delta, bool)
-            or not isinstance(stabilization_min_delta, float | int)
-            or not (stabilization_min_delta >= 0)
-        ):
-            raise ValueError(f"stabilization_min_delta must be a number >= 0, got {stabilization_min_delta!r}")
-        if stabilization_metric not in METRICS:
-            raise ValueError(f"stabilization_metric must be one of {METRICS}, got {stabilization_metric!r}")
-        if (
-            isinstance(stabilization_val_fraction, bool)
-            or not isinstance(stabilization_val_fraction, float | int)
-            or not 0.0 < stabilization_val_fraction <= 0.5
-        ):
-            raise ValueError(f"stabilization_val_fraction must be in (0, 0.5], got {stabilization_val_fraction!r}")
-        if not isinstance(stabilization_restore_best, bool):
-            raise ValueError(f"stabilization_restore_best must be True or False, got {stabilization_restore_best!r}")
-        if exploration not in EXPLORATIONS:
-            raise ValueError(f"exploration must be one of {EXPLORATIONS}, got {exploration!r}")
+        check_settings(locals())
         if isinstance(policy, type) and not issubclass(policy, SPEQPolicy):
             raise ValueError(
                 f"policy must be one of {sorted(self.policy_aliases)} or a SPEQPolicy subclass, got {policy.__name__}: "
                 "SPEQ needs its dropout critics. A SAC checkpoint cannot be loaded as SPEQ; load it with SAC.load(), "
                 "or train SPEQ from scratch"
             )
-        if isinstance(env, str):
-            env = maybe_make_env(env, verbose)
-        if env is not None:
-            action_space = env.action_space
-            if not isinstance(action_space, spaces.Box):
-                raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {action_space!r}")
-        self.stabilization_freq = int(stabilization_freq)
-        self.stabilization_steps = int(stabilization_steps)
-        self.stabilization_impl = stabilization_impl
-        self.stabilization_compile = stabilization_compile
-        self.stabilization_updates = stabilization_updates
-        self.policy_delay = policy_delay
-        self.sample_reuse = sample_reuse
-        self.actor_q_reduction = actor_q_reduction
-        self.n_target_critics = n_target_critics
-        self.exploration = exploration
-        self.stabilization_patience = stabilization_patience
-        self.stabilization_check_freq = stabilization_check_freq
-        self.stabilization_min_steps = stabilization_min_steps
-        self.stabilization_min_delta = float(stabilization_min_delta)
-        self.stabilization_metric = stabilization_metric
-        self.stabilization_val_fraction = float(stabilization_val_fraction)
-        self.stabilization_restore_best = stabilization_restore_best
-        #: phases due but not run yet (a callback stopped training at a boundary); saved with the model
-        self.pending_stabilization_phases = 0
+        env = maybe_make_env(env, verbose) if isinstance(env, str) else env
+        if env is not None and not isinstance(env.action_space, spaces.Box):
+            raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {env.action_space!r}")
+        self.stabilization_freq, self.stabilization_steps = int(stabilization_freq), int(stabilization_steps)
+        self.stabilization_impl, self.stabilization_compile = stabilization_impl, stabilization_compile
+        self.stabilization_updates, self.policy_delay, self.sample_reuse = stabilization_updates, policy_delay, sample_reuse
+        self.actor_q_reduction, self.n_target_critics = actor_q_reduction, n_target_critics
+        self.exploration, self.early_stopping = exploration, EarlyStopping.parse(early_stopping)
+        # The schedule's state, saved with the model: phases the schedule ran in this run, and the
+        # (F, learning_starts, N) it ran them for
+        self.n_scheduled_phases = 0
+        self._schedule_key = (self.stabilization_freq, learning_starts, self.stabilization_steps)
         # Accounting, saved with the model (the paper's Table 1 counts each network update once)
         self.n_stabilization_phases = 0
         self.critic_updates_online = 0
@@ -347,21 +291,6 @@ class SPEQ(SAC):
         a network). SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M.
         """
         return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
-
-    @property
-    def early_stopping(self) -> EarlyStopping | None:
-        """The phase's early-stopping settings, ``None`` for phases of exactly N updates (the paper)."""
-        if self.stabilization_patience is None:
-            return None
-        return EarlyStopping(
-            patience=self.stabilization_patience,
-            check_freq=self.stabilization_check_freq,
-            min_steps=self.stabilization_min_steps,
-            min_delta=self.stabilization_min_delta,
-            metric=self.stabilization_metric,
-            fraction=self.stabilization_val_fraction,
-            restore_best=self.stabilization_restore_best,
-        )
 
     def current_ent_coef(self) -> th.Tensor:
         """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
@@ -480,186 +409,79 @@ class SPEQ(SAC):
         Run one offline stabilization phase: ``n_updates`` critic-only updates on the replay buffer
         as it stands, no env interaction, actor and entropy coefficient frozen, targets Polyak-updated
         after every update, the critics' optimizer (and its Adam state) shared with online training.
+        The schedule of ``learn()`` calls it; a phase run by hand counts in ``n_stabilization_phases``
+        but not in the schedule's ``n_scheduled_phases``.
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
         :return: the phase's statistics: ``updates`` (made: fewer than ``n_updates`` when the phase
-            stopped early), ``seconds``, ``critic_loss_start`` and
-            ``critic_loss_end`` (mean loss over the first and the last block of updates: 500, or
-            ``stabilization_check_freq`` if smaller), ``compiled``
-            (1.0 when the update ran compiled, see ``stabilization_compile``), ``q_bias_before`` and
-            ``q_bias_after`` (the critics' mean estimate minus the discounted Monte-Carlo return on
-            the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`), the same
-            divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``; with early stopping
-            (``stabilization_patience``) also ``val_first``, ``val_best``, ``val_last``,
-            ``val_best_step``, ``val_checks``, ``stopped_early`` and ``val_seconds`` (the part of
-            ``seconds`` spent validating)
+            stopped early), ``seconds``, ``critic_loss_start`` and ``critic_loss_end`` (mean loss over
+            the first and the last block of updates: 500, or ``early_stopping.check_freq`` if smaller),
+            ``compiled`` (1.0 when the update ran compiled, see ``stabilization_compile``),
+            ``q_bias_before`` and ``q_bias_after`` (the critics' mean estimate minus the discounted
+            Monte-Carlo return on the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`),
+            the same divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``; with
+            ``early_stopping`` also ``val_first``, ``val_best``, ``val_last``, ``val_best_step``,
+            ``val_checks``, ``stopped_early`` and ``val_seconds`` (the part of ``seconds`` spent validating)
         """
-        _check_int("n_updates", n_updates, 0)
+        check_number("n_updates", n_updates, 0, integer=True)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
             raise RuntimeError("stabilize() needs a non-empty replay buffer: collect transitions first")
         if getattr(self, "_logger", None) is None:
             # a model loaded (or built) without learn(): SB3 configures the logger in learn()
             self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "SPEQ"))
         if n_updates == 0:  # nothing to do is not a phase
-            nan = float("nan")
-            return {"updates": 0.0, "seconds": 0.0, "critic_loss_start": nan, "critic_loss_end": nan, "compiled": 0.0,
-                    "q_bias_before": nan, "q_bias_after": nan, "normalized_q_bias_before": nan,
-                    "normalized_q_bias_after": nan, "mc_return": nan}  # fmt: skip
-        bias_before = q_bias(self)
-        start = time.perf_counter()
-        phase = self.n_stabilization_phases + 1
-        impl = self.stabilization_impl
-        reason = fast_path_unsupported(self) if impl == "fast" else None
-        if impl == "fast" and self.stabilization_updates != "critic":
-            reason = f"stabilization_updates={self.stabilization_updates!r}"
-        if reason is not None:
-            if self.verbose >= 1 and not getattr(self, "_warned_fallback", False):
-                print(f"SPEQ: stabilization uses the reference path ({reason})")
-                self._warned_fallback = True
-            impl = "reference"
-        compiled = self.stabilization_compile is True or (
-            self.stabilization_compile == "auto" and self.device.type == "cpu" and n_updates >= COMPILE_MIN_UPDATES
-        )
-        counts_critic = self.stabilization_updates != "actor"
-        # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
-        # on GPU that would synchronise every update, so losses stay on the device, checked per block.
-        check_finite = self.device.type == "cpu"
-        block_size = 500
-        losses = th.empty(block_size, device=self.device)
-        first_loss = last_loss = float("nan")
-        fast: FastStabilization | None = None
-        validation: PhaseValidation | None = None
-        settings = self.early_stopping
-        positions: np.ndarray | None = None
-        pbar = None
-        done = i = 0
-        next_check = n_updates
-        try:
-            # everything the phase sets up is inside the try: after a failure anywhere (a missing
-            # progress bar package, Ctrl-C, a bad loss) the modes and gradients are reset as after a phase
-            self.policy.set_training_mode(True)
-            self.critic_target.set_training_mode(self.policy.target_dropout)
-            if self.stabilization_updates == "critic":
-                self.actor.set_training_mode(False)
-            if progress_bar:
-                from tqdm.rich import tqdm
-
-                pbar = tqdm(total=n_updates, desc=f"stabilization {phase}", leave=False)
-            if impl == "fast":
-                fast = FastStabilization(self, compile=compiled)
-            if settings is not None:
-                validation = PhaseValidation(self, settings)
-                positions = validation.train_positions  # the validation set is held out of every batch
-                validation.check(0)
-                next_check = min(settings.check_freq, n_updates)
-            while done < n_updates:
-                block = min(block_size, n_updates - done, next_check - done)
-                for i in range(block):
-                    if fast is not None:
-                        losses[i] = fast.update(fast.sample_indices(positions), check_finite)
-                    else:
-                        losses[i] = reference_update(self, check_finite, self.stabilization_updates, positions)
-                    # counted as each update is applied, so an interrupted phase counts what it did
-                    if counts_critic:
-                        self.critic_updates_stabilization += 1
-                values = losses[:block].cpu().numpy()
-                bad = np.flatnonzero(~np.isfinite(values))
-                if bad.size > 0:  # on GPU: the block up to the bad update was applied
-                    raise NonFiniteLossError(
-                        f"critic loss is {values[bad[0]]} in stabilization phase {phase} at update "
-                        f"{done + int(bad[0]) + 1} of {n_updates}; training stopped (on GPU the block of updates "
-                        "up to it was applied)"
-                    )
-                # windowed means: one batch's loss is too noisy to show the phase's curve
-                if done == 0:
-                    first_loss = float(values.mean())
-                last_loss = float(values.mean())
-                done += block
-                if pbar is not None:
-                    pbar.update(block)
-                if validation is not None and done == next_check:
-                    next_check = min(next_check + validation.settings.check_freq, n_updates)
-                    if validation.check(done):
-                        break
-            if validation is not None:
-                validation.finish(done)
-        except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
-            raise NonFiniteLossError(
-                f"critic loss is {error.value} in stabilization phase {phase} at update {done + i + 1} of {n_updates}; "
-                "training stopped"
-            ) from None
-        finally:
-            # whether the phase really ran compiled (compilation can fail and fall back)
-            compiled = fast is not None and fast.compiled
-            if fast is not None:
-                fast.close()
-            if pbar is not None:
-                pbar.close()
-            self.policy.set_training_mode(False)
-
-        seconds = time.perf_counter() - start
-        self.n_stabilization_phases = phase
-        bias_after = q_bias(self)
-        stats = {
-            "updates": float(done),
-            "seconds": seconds,
-            "critic_loss_start": first_loss,
-            "critic_loss_end": last_loss,
-            "compiled": float(compiled),
-            "q_bias_before": bias_before["bias"],
-            "q_bias_after": bias_after["bias"],
-            "normalized_q_bias_before": bias_before["normalized_bias"],
-            "normalized_q_bias_after": bias_after["normalized_bias"],
-            "mc_return": bias_after["mc_return"],
-        }
-        if validation is not None:
-            stats.update(validation.summary())
-        self.logger.record("speq/phase_updates", done)
-        self.logger.record("speq/phase_seconds", seconds)
-        self.logger.record("speq/phase_updates_per_second", done / seconds if seconds > 0 else 0.0)
-        self.logger.record("speq/phase_critic_loss_start", first_loss)
-        self.logger.record("speq/phase_critic_loss_end", last_loss)
-        self.logger.record("speq/phase_compiled", int(compiled))
-        for key in ("q_bias_before", "q_bias_after", "normalized_q_bias_before", "normalized_q_bias_after", "mc_return"):
-            self.logger.record(f"speq/phase_{key}", stats[key])
-        if validation is not None:
-            for key in ("val_first", "val_best", "val_last", "val_best_step", "stopped_early", "val_seconds"):
-                self.logger.record(f"speq/phase_{key}", stats[key])
-        self._record_counters()
-        if self.verbose >= 1:
-            print(
-                f"SPEQ stabilization phase {phase}: {done} critic updates in {seconds:.1f} s "
-                f"(timestep {self.num_timesteps}, critic loss {first_loss:.4g} -> {last_loss:.4g}, "
-                f"Q-bias {bias_before['bias']:.4g} -> {bias_after['bias']:.4g}" + (", compiled)" if compiled else ")"),
-                file=sys.stdout,
-            )
-            if validation is not None:
-                summary = validation.summary()
-                best_step = summary["val_best_step"]  # nan when the phase ended within the warm-up
-                restored = self.stabilization_restore_best and math.isfinite(best_step) and best_step != done
-                print(
-                    f"  validation {self.stabilization_metric}: {summary['val_first']:.4g} -> best {summary['val_best']:.4g} "
-                    f"at update {best_step:.0f} -> {summary['val_last']:.4g}; "
-                    + (f"stopped early after {done} of {n_updates}" if summary["stopped_early"] else f"ran all {done}")
-                    + (", best critics restored" if restored else ""),
-                    file=sys.stdout,
-                )
+            keys = ("critic_loss_start", "critic_loss_end", "q_bias_before", "q_bias_after", "normalized_q_bias_before",
+                    "normalized_q_bias_after", "mc_return")  # fmt: skip
+            return {"updates": 0.0, "seconds": 0.0, "compiled": 0.0, **dict.fromkeys(keys, float("nan"))}
+        stats = Phase(self, n_updates, progress_bar).run()
+        record_phase(self, stats, n_updates)
         return stats
+
+    # -------------------------------------------------------------------------------------- schedule
+
+    @property
+    def pending_stabilization_phases(self) -> int:
+        """Phases the schedule owes at ``num_timesteps`` and has not run (a checkpoint or a stop at a boundary)."""
+        key = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
+        if key != self._schedule_key:  # F, learning_starts or N changed (load overrides): keep what is owed
+            owed = max(phases_due(self.num_timesteps, *self._schedule_key) - self.n_scheduled_phases, 0)
+            due = phases_due(self.num_timesteps, *key)
+            self.n_scheduled_phases, self._schedule_key = due - min(owed, due), key
+        return phases_due(self.num_timesteps, *key) - self.n_scheduled_phases
+
+    def _run_scheduled_phases(self) -> None:
+        """Run the phases due at ``num_timesteps``; tell each :class:`StabilizationCallback` of ``learn()``."""
+        while self.pending_stabilization_phases > 0:
+            if self.replay_buffer is None or self.replay_buffer.size() == 0:
+                warnings.warn(
+                    f"SPEQ: {self.pending_stabilization_phases} pending stabilization phase(s) dropped: the replay "
+                    "buffer is empty (load it with load_replay_buffer() before learn() to run them)"
+                )
+                self.n_scheduled_phases += self.pending_stabilization_phases
+                return
+            stats = self.stabilize(self.stabilization_steps, progress_bar=self._phase_progress_bar)
+            self.n_scheduled_phases += 1
+            for listener in self._phase_listeners:
+                listener.on_phase_end(stats)
 
     # ------------------------------------------------------------------------------------ learning
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        callbacks: list[BaseCallback] = []
-        if isinstance(callback, list):
-            callbacks.extend(callback)
-        elif isinstance(callback, BaseCallback):
-            callbacks.append(callback)
-        elif callback is not None:
-            callbacks.append(ConvertCallback(callback))
-        if not any(isinstance(c, StabilizationCallback) for c in callbacks):
-            callbacks.append(StabilizationCallback(progress_bar=progress_bar))
-        return super()._init_callback(callbacks, progress_bar)
+        callback = super()._init_callback(callback, progress_bar)
+        # the model runs the schedule; every StabilizationCallback in the tree hears about each phase
+        self._phase_listeners = [c for c in find_callbacks(callback) if isinstance(c, StabilizationCallback)]
+        self._phase_progress_bar = progress_bar or any(c.progress_bar for c in self._phase_listeners)
+        return callback
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> Any:
+        # phases owed from before this rollout (a checkpoint, or a callback that stopped training at
+        # a boundary), then those of its steps: after the transitions are stored, before the update
+        self._run_scheduled_phases()
+        rollout = super().collect_rollouts(*args, **kwargs)
+        if rollout.continue_training:
+            self._run_scheduled_phases()
+        return rollout
 
     def learn(
         self: SelfSPEQ,
@@ -670,14 +492,7 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _setup_learn(
         self,
@@ -688,7 +503,7 @@ class SPEQ(SAC):
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
         if reset_num_timesteps:  # a new run: phases due in the previous one are not carried over
-            self.pending_stabilization_phases = 0
+            self.n_scheduled_phases = 0
         return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
 
     def _sample_action(
@@ -710,18 +525,48 @@ class SPEQ(SAC):
             self._check_schedule(self.env)
 
     def _setup_model(self) -> None:
+        # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
+        self._migrate_saved_state()
+        check_settings(vars(self))
+        self.early_stopping = EarlyStopping.parse(self.early_stopping)
         super()._setup_model()
-        # here rather than in __init__: SPEQ.load() restores the saved F and train_freq before this
         if self.env is not None:
             self._check_schedule(self.env)
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
+        self._phase_listeners = []
+        self._phase_progress_bar = self._warned_fallback = False
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
             # SB3's Adam for log(alpha), as one fused kernel (same update rule)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
 
+    def _migrate_saved_state(self) -> None:
+        """A model saved by an earlier version: its flat early-stopping settings and pending phases."""
+        state = self.__dict__
+        if "stabilization_patience" in state:
+            names = ("patience", "check_freq", "min_steps", "min_delta", "metric", "val_fraction", "restore_best")
+            flat = {name: state.pop(f"stabilization_{name}") for name in names}
+            self.early_stopping = None if flat["patience"] is None else EarlyStopping(**flat)
+        if "pending_stabilization_phases" in state:
+            self._schedule_key = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
+            due = phases_due(self.num_timesteps, *self._schedule_key)
+            self.n_scheduled_phases = due - state.pop("pending_stabilization_phases")
+
+    @classmethod
+    def load(cls: type[SelfSPEQ], path: str | Path | Any, env: GymEnv | None = None, device: th.device | str = "auto",
+             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
+             **kwargs: Any) -> SelfSPEQ:  # fmt: skip
+        """
+        SB3's ``load``; the keyword arguments that override saved settings are checked as the
+        constructor checks them (after loading, before any training), and must be constructor arguments.
+        """
+        unknown = sorted(set(kwargs) - set(inspect.signature(cls.__init__).parameters))
+        if unknown:
+            raise ValueError(f"SPEQ.load: {unknown} are not SPEQ arguments (see help(SPEQ))")
+        return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
+
     def _excluded_save_params(self) -> list[str]:
-        # parameter lists are rebuilt from the policy, never saved
-        excluded = ["_warned_fallback", "_actor_params"]
+        # rebuilt from the policy and the callbacks of each learn(), never saved
+        excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar"]
         return [*super()._excluded_save_params(), *excluded]
 
 

@@ -26,18 +26,22 @@ Two implementations compute this, from the same forward pass
 from __future__ import annotations
 
 import math
+import sys
+import time
 import warnings
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import polyak_update
 
+from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.common.dropout import MaskSampler
 from sb3_speq.speq import losses
-from sb3_speq.speq.losses import NonFiniteLoss, squashed_sample, target_subset, td_target
+from sb3_speq.speq.early_stopping import PhaseValidation
+from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, squashed_sample, target_subset, td_target
 from sb3_speq.speq.policies import DropoutEnsembleCritic, ensemble_forward
 
 if TYPE_CHECKING:
@@ -45,6 +49,10 @@ if TYPE_CHECKING:
 
 #: states per forward pass when precomputing features and the actor's distribution
 _CHUNK = 65_536
+#: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
+COMPILE_MIN_UPDATES = 10_000
+#: updates per block: the phase reads its losses (and checks them on GPU) once per block
+BLOCK = 500
 
 
 def reference_update(
@@ -334,3 +342,167 @@ class FastStabilization:
         with th.no_grad():
             th._foreach_lerp_(self.target_params, self.params, self.tau)
         return loss.detach()
+
+
+class Phase:
+    """
+    One stabilization phase of ``model``: ``run()`` makes up to ``n_updates`` critic updates
+    (fewer when early stopping ends it) and returns the phase's statistics.
+
+    The phase chooses its path (:class:`FastStabilization`, or :func:`reference_update` where the
+    fast one does not apply), sets the training modes (actor frozen, dropout on), holds out the
+    validation set of early stopping, checks every loss, and leaves the modes and gradients as after
+    a phase even when an update fails.
+
+    :param model: the SPEQ model
+    :param n_updates: the most updates to make (the paper's N)
+    :param progress_bar: show a progress bar over the updates
+    """
+
+    def __init__(self, model: SPEQ, n_updates: int, progress_bar: bool = False):
+        self.model, self.n_updates, self.progress_bar = model, n_updates, progress_bar
+        self.number = model.n_stabilization_phases + 1
+        reason = fast_path_unsupported(model) if model.stabilization_impl == "fast" else None
+        if model.stabilization_impl == "fast" and model.stabilization_updates != "critic":
+            reason = f"stabilization_updates={model.stabilization_updates!r}"
+        if reason is not None and model.verbose >= 1 and not model._warned_fallback:
+            print(f"SPEQ: stabilization uses the reference path ({reason})")
+            model._warned_fallback = True
+        self.fast_path = model.stabilization_impl == "fast" and reason is None
+        self.compile = model.stabilization_compile is True or (
+            model.stabilization_compile == "auto" and model.device.type == "cpu" and n_updates >= COMPILE_MIN_UPDATES
+        )
+        #: updates made so far
+        self.done = 0
+
+    def run(self) -> dict[str, float]:
+        """Run the phase; return ``updates``, ``seconds``, the losses, the Q-bias and early stopping's figures."""
+        model = self.model
+        bias_before = q_bias(model)
+        start = time.perf_counter()
+        fast: FastStabilization | None = None
+        validation: PhaseValidation | None = None
+        pbar = None
+        try:
+            # everything the phase sets up is inside the try: after a failure anywhere (a missing
+            # progress bar package, Ctrl-C, a bad loss) the modes and gradients are reset as after a phase
+            model.policy.set_training_mode(True)
+            model.critic_target.set_training_mode(model.policy.target_dropout)
+            if model.stabilization_updates == "critic":
+                model.actor.set_training_mode(False)
+            if self.progress_bar:
+                from tqdm.rich import tqdm
+
+                pbar = tqdm(total=self.n_updates, desc=f"stabilization {self.number}", leave=False)
+            if self.fast_path:
+                fast = FastStabilization(model, compile=self.compile)
+            if model.early_stopping is not None:
+                validation = PhaseValidation(model, model.early_stopping, self.n_updates)
+                validation.check(0)
+            loss_start, loss_end = self._updates(fast, validation, pbar)
+            if validation is not None:
+                validation.finish(self.done)
+        finally:
+            compiled = fast is not None and fast.compiled  # compilation can fail and fall back
+            if fast is not None:
+                fast.close()
+            if pbar is not None:
+                pbar.close()
+            model.policy.set_training_mode(False)
+        seconds = time.perf_counter() - start
+        model.n_stabilization_phases = self.number
+        bias_after = q_bias(model)
+        stats = {"updates": float(self.done), "seconds": seconds, "critic_loss_start": loss_start,
+                 "critic_loss_end": loss_end, "compiled": float(compiled), "q_bias_before": bias_before["bias"],
+                 "q_bias_after": bias_after["bias"], "normalized_q_bias_before": bias_before["normalized_bias"],
+                 "normalized_q_bias_after": bias_after["normalized_bias"], "mc_return": bias_after["mc_return"]}  # fmt: skip
+        if validation is not None:
+            stats.update(validation.summary())
+        return stats
+
+    def _updates(self, fast: FastStabilization | None, validation: PhaseValidation | None, pbar: Any) -> tuple[float, float]:
+        """The update loop, in blocks between two validation checks; returns the first and last block's mean loss."""
+        model, n = self.model, self.n_updates
+        # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
+        # on GPU that would synchronise every update, so losses stay on the device, checked per block.
+        check_finite = model.device.type == "cpu"
+        counts_critic = model.stabilization_updates != "actor"
+        positions = validation.train_positions if validation is not None else None  # held out of every batch
+        check_freq = validation.settings.check_freq if validation is not None else n
+        values = th.empty(BLOCK, device=model.device)
+        first = last = math.nan
+        next_check = min(check_freq, n)
+        while self.done < n:
+            block = min(BLOCK, n - self.done, next_check - self.done)
+            for i in range(block):
+                try:
+                    if fast is not None:
+                        values[i] = fast.update(fast.sample_indices(positions), check_finite)
+                    else:
+                        values[i] = reference_update(model, check_finite, model.stabilization_updates, positions)
+                except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
+                    raise NonFiniteLossError(
+                        f"critic loss is {error.value} in stabilization phase {self.number} at update {self.done + i + 1} "
+                        f"of {n}; training stopped"
+                    ) from None
+                if counts_critic:  # counted as each update is applied, so an interrupted phase counts what it did
+                    model.critic_updates_stabilization += 1
+            block_losses = values[:block].cpu().numpy()
+            bad = np.flatnonzero(~np.isfinite(block_losses))
+            if bad.size > 0:  # on GPU: the block up to the bad update was applied
+                raise NonFiniteLossError(
+                    f"critic loss is {block_losses[bad[0]]} in stabilization phase {self.number} at update "
+                    f"{self.done + int(bad[0]) + 1} of {n}; training stopped (on GPU the block up to it was applied)"
+                )
+            # windowed means: one batch's loss is too noisy to show the phase's curve
+            if self.done == 0:
+                first = float(block_losses.mean())
+            last = float(block_losses.mean())
+            self.done += block
+            if pbar is not None:
+                pbar.update(block)
+            if validation is not None and self.done == next_check:
+                next_check = min(next_check + check_freq, n)
+                if validation.check(self.done):
+                    break
+        return first, last
+
+
+def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
+    """
+    Log a phase's statistics under ``speq/phase_*`` and the counters, and print its line at ``verbose >= 1``.
+
+    :param model: the SPEQ model the phase ran on
+    :param stats: what :meth:`Phase.run` returned
+    :param n_updates: the most updates the phase could make
+    """
+    done, seconds = int(stats["updates"]), stats["seconds"]
+    model.logger.record("speq/phase_updates", done)
+    model.logger.record("speq/phase_seconds", seconds)
+    model.logger.record("speq/phase_updates_per_second", done / seconds if seconds > 0 else 0.0)
+    model.logger.record("speq/phase_compiled", int(stats["compiled"]))
+    keys = ["critic_loss_start", "critic_loss_end", "q_bias_before", "q_bias_after", "normalized_q_bias_before",
+            "normalized_q_bias_after", "mc_return"]  # fmt: skip
+    if "val_first" in stats:
+        keys += ["val_first", "val_best", "val_last", "val_best_step", "stopped_early", "val_seconds"]
+    for key in keys:
+        model.logger.record(f"speq/phase_{key}", stats[key])
+    model._record_counters()
+    if model.verbose < 1:
+        return
+    print(
+        f"SPEQ stabilization phase {model.n_stabilization_phases}: {done} critic updates in {seconds:.1f} s "
+        f"(timestep {model.num_timesteps}, critic loss {stats['critic_loss_start']:.4g} -> {stats['critic_loss_end']:.4g}, "
+        f"Q-bias {stats['q_bias_before']:.4g} -> {stats['q_bias_after']:.4g}" + (", compiled)" if stats["compiled"] else ")"),
+        file=sys.stdout,
+    )
+    if "val_first" in stats:
+        settings, best_step = model.early_stopping, stats["val_best_step"]  # nan: the phase ended within the warm-up
+        restored = settings is not None and settings.restore_best and math.isfinite(best_step) and best_step != done
+        print(
+            f"  validation {settings.metric if settings else ''}: {stats['val_first']:.4g} -> best {stats['val_best']:.4g} "
+            f"at update {best_step:.0f} -> {stats['val_last']:.4g}; "
+            + (f"stopped early after {done} of {n_updates}" if stats["stopped_early"] else f"ran all {done}")
+            + (", best critics restored" if restored else ""),
+            file=sys.stdout,
+        )

@@ -62,6 +62,13 @@ def _default_config(init: Any) -> Any:
     return wrapper
 
 
+def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
+    """The configured early stopping (a YAML mapping, or an ``EarlyStopping`` from ``-params``) as a dict."""
+    from dataclasses import asdict, is_dataclass
+
+    return asdict(early_stopping) if is_dataclass(early_stopping) and not isinstance(early_stopping, type) else early_stopping
+
+
 def _keep_policy_kwargs(objective: Any) -> Any:
     """
     RL Zoo replaces ``policy_kwargs`` with the sampled one; for SPEQ the sampled keys are merged
@@ -87,7 +94,7 @@ def _keep_policy_kwargs(objective: Any) -> Any:
                 "n_timesteps": int(self.n_timesteps),
                 "learning_starts": int(self._hyperparams.get("learning_starts", 5_000)),
                 "stabilization_freq": self._hyperparams.get("stabilization_freq"),
-                "stabilization_patience": self._hyperparams.get("stabilization_patience"),
+                "early_stopping": _as_dict(self._hyperparams.get("early_stopping")),
                 "pinned": pinned,
             }
         )

@@ -10,8 +10,8 @@ import optuna
 
 #: the configured ``policy_kwargs`` of the trial being sampled (set around RL Zoo's objective)
 BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("BASE_POLICY_KWARGS", default=None)
-#: the experiment of the trial being sampled: ``n_timesteps``, ``learning_starts`` and the keys the
-#: user pinned with ``-params`` (set around RL Zoo's objective)
+#: the experiment of the trial being sampled: ``n_timesteps``, ``learning_starts``, the configured
+#: ``early_stopping`` and the keys the user pinned with ``-params`` (set around RL Zoo's objective)
 EXPERIMENT: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("EXPERIMENT", default=None)
 
 #: the paper's sweeps: F from 5k to 100k and N up to ~100k on Humanoid; the ranges extend below
@@ -21,7 +21,7 @@ STABILIZATION_STEPS_RANGE = (1_000, 150_000)
 DROPOUT_RATE_RANGE = (1e-4, 0.2)
 LEARNING_RATE_RANGE = (1e-4, 1e-3)
 BATCH_SIZES = (64, 128, 256, 512)
-#: early stopping (searched when the configuration sets ``stabilization_patience``): patience in
+#: early stopping (searched when the configuration sets ``early_stopping``): patience in
 #: updates, scaled with the budget like N, and the relative improvement that counts
 PATIENCE_RANGE = (1_000, 30_000)
 MIN_DELTA_RANGE = (0.0, 0.05)
@@ -52,10 +52,11 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     """
     Sample SPEQ hyperparameters (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature).
 
-    With ``stabilization_patience`` in the configuration (adaptive phases), the patience and
-    ``stabilization_min_delta`` are searched too. A key given with ``-params`` on the command line
-    is pinned: it is not sampled, so the trial keeps the given value (RL Zoo would otherwise
-    overwrite it with the sampled one).
+    With ``early_stopping`` in the configuration (adaptive phases), its ``patience`` and
+    ``min_delta`` are searched too (trial parameters ``early_stopping.patience`` and
+    ``early_stopping.min_delta``; the other fields keep their configured values). A key given with
+    ``-params`` on the command line is pinned: it is not sampled, so the trial keeps the given
+    value (RL Zoo would otherwise overwrite it with the sampled one).
 
     :param trial: the Optuna trial
     :param n_actions: action dimension (unused)
@@ -78,14 +79,12 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
         params["learning_rate"] = trial.suggest_float("learning_rate", *LEARNING_RATE_RANGE, log=True)
     if "batch_size" not in pinned:
         params["batch_size"] = trial.suggest_categorical("batch_size", BATCH_SIZES)
-    if experiment.get("stabilization_patience") is not None:  # adaptive phases: tune when they stop
+    if experiment.get("early_stopping") is not None and "early_stopping" not in pinned:  # adaptive phases
         scale = steps_range[1] / STABILIZATION_STEPS_RANGE[1]
-        if "stabilization_patience" not in pinned:
-            low, high = (max(int(v * scale), 1) for v in PATIENCE_RANGE)
-            params["stabilization_patience"] = trial.suggest_int("stabilization_patience", low, high, log=True)
-        if "stabilization_min_delta" not in pinned:
-            params["stabilization_min_delta"] = trial.suggest_float("stabilization_min_delta", *MIN_DELTA_RANGE)
-    hyperparams = convert_speq_params(params)
+        low, high = (max(int(v * scale), 1) for v in PATIENCE_RANGE)
+        params["early_stopping.patience"] = trial.suggest_int("early_stopping.patience", low, high, log=True)
+        params["early_stopping.min_delta"] = trial.suggest_float("early_stopping.min_delta", *MIN_DELTA_RANGE)
+    hyperparams = convert_speq_params(params, experiment.get("early_stopping"))
     if "stabilization_freq" in hyperparams:
         hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)
     freq = hyperparams.get("stabilization_freq", experiment.get("stabilization_freq"))
@@ -98,16 +97,20 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     return hyperparams
 
 
-def convert_speq_params(sampled_params: dict[str, Any]) -> dict[str, Any]:
+def convert_speq_params(sampled_params: dict[str, Any], early_stopping: dict[str, Any] | None = None) -> dict[str, Any]:
     """
     Turn a trial's parameters into ``SPEQ`` keyword arguments (RL Zoo's ``HYPERPARAMS_CONVERTER``,
     used by ``--trial-id`` to reload a trial).
 
     :param sampled_params: ``trial.params``
+    :param early_stopping: the configured early-stopping fields the sampled ones are merged into
     :return: keyword arguments for ``SPEQ``; ``dropout_rate`` goes into ``policy_kwargs``, merged
-        with the configured ones
+        with the configured ones, and ``early_stopping.<field>`` into ``early_stopping``
     """
-    hyperparams = dict(sampled_params)
+    hyperparams = {k: v for k, v in sampled_params.items() if not k.startswith("early_stopping.")}
+    sampled_stopping = {k.split(".", 1)[1]: v for k, v in sampled_params.items() if k.startswith("early_stopping.")}
+    if sampled_stopping:
+        hyperparams["early_stopping"] = {**(early_stopping or {}), **sampled_stopping}
     policy_kwargs = dict(BASE_POLICY_KWARGS.get() or {})
     if "dropout_rate" in hyperparams:
         policy_kwargs["dropout_rate"] = hyperparams.pop("dropout_rate")
