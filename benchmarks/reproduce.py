@@ -16,7 +16,7 @@ then Table 1, the figures and aggregate metrics (IQM with bootstrap confidence i
 
     # a variant of a preset: constructor arguments that win over the preset's, saved and reported
     # as <system>+<tag> (here speq_adaptive+warmup35k)
-    python benchmarks/reproduce.py run --systems speq_adaptive --set stabilization_min_steps=35000 \
+    python benchmarks/reproduce.py run --systems speq_adaptive --set "early_stopping=dict(min_steps=35000)" \
         --tag warmup35k ...
 
 ``--scale`` shrinks the random start steps, F, N and the evaluation interval together; ``--steps``
@@ -41,6 +41,9 @@ from typing import Any
 
 import numpy as np
 
+#: what the harness sets itself, so that --set cannot
+HARNESS_KEYS = {"seed": "--seeds", "device": "--device", "env": "--envs", "env_id": "--envs", "scale": "--scale",
+                "preset": "--systems"}  # fmt: skip
 #: the paper's order of systems in tables and legends
 ORDER = ["sac", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
 FIELDS = [
@@ -98,10 +101,11 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     preset, overrides = system, args.get("overrides", {})
     if args.get("tag"):
         system = f"{preset}+{args['tag']}"  # the variant's name in file names, CSVs and the report
-    name = f"{system}__{env_id}__{seed}" + (f"__budget-{args['budget_of']}" if args["budget_of"] else "")
+    name = run_name(preset, env_id, seed, args)
     path = Path(args["out"]) / "runs" / f"{name}.csv"
     if path.exists():
         return f"skip {name} (done)"
+    recorded = run_settings(preset, args)
     scale = args["scale"]
     model = make_model(preset, env_id, scale=scale, seed=seed, device=args["device"], **overrides)
     eval_env = gym.make(env_id)
@@ -136,7 +140,8 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
         model.save(tmp / "model.zip")
         model.save_replay_buffer(tmp / "replay_buffer.pkl")
         th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
-        state = {"rows": rows, "phase_rows": phase_rows, "elapsed": time.perf_counter() - start, "resumed_at": resumed_at}
+        state = {"rows": rows, "phase_rows": phase_rows, "elapsed": time.perf_counter() - start, "resumed_at": resumed_at,
+                 "settings": recorded}  # fmt: skip
         (tmp / "state.json").write_text(json.dumps(state))
         old = checkpoint.with_name(checkpoint.name + ".old")
         if checkpoint.exists():
@@ -206,6 +211,7 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
             writer = csv.DictWriter(f, PHASE_FIELDS)
             writer.writeheader()
             writer.writerows(phase_rows)
+    path.with_suffix(".json").write_text(json.dumps(recorded, indent=1) + "\n")  # what the run ran with
     os.replace(tmp, path)  # a run is done only once its CSV is complete
     shutil.rmtree(checkpoint, ignore_errors=True)
     return f"done {name}: return {rows[-1]['mean_return']} after {rows[-1]['env_steps']} steps in {rows[-1]['wall_seconds']} s"
@@ -517,17 +523,73 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
 
 
 def parse_overrides(pairs: list[str]) -> dict[str, Any]:
-    """``["key=value", ...]`` to constructor arguments; a value is a Python literal, else a string."""
+    """
+    ``["key=value", ...]`` to constructor arguments: a value is a Python literal, a ``dict(k=literal, ...)``
+    or a bare word (a string); the keys the harness sets itself are refused.
+    """
     overrides: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.isidentifier():
             raise SystemExit(f"--set: expected KEY=VALUE with KEY a parameter name, got {pair!r}")
+        if key in HARNESS_KEYS:
+            raise SystemExit(f"--set {key}: the harness sets {key} itself ({HARNESS_KEYS[key]})")
         try:
-            overrides[key] = ast.literal_eval(value)
+            overrides[key] = literal(value)
         except (ValueError, SyntaxError):
+            if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.-]*", value):
+                raise SystemExit(
+                    f"--set {key}: {value!r} is not a Python literal, a dict(...) of literals or a word"
+                ) from None
             overrides[key] = value
     return overrides
+
+
+def literal(text: str) -> Any:
+    """A Python literal, or ``dict(key=literal, ...)`` as the policy_kwargs of RL Zoo's YAML write it."""
+    node = ast.parse(text, mode="eval").body
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+        return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords if kw.arg is not None}
+    return ast.literal_eval(node)
+
+
+def run_name(system: str, env_id: str, seed: int, args: dict) -> str:
+    """``<system>[+<tag>]__<env>__<seed>[__budget-<system>]``, the name of a run's files."""
+    system = f"{system}+{args['tag']}" if args.get("tag") else system
+    return f"{system}__{env_id}__{seed}" + (f"__budget-{args['budget_of']}" if args["budget_of"] else "")
+
+
+def run_settings(preset: str, args: dict) -> dict[str, Any]:
+    """What a run's numbers depend on, recorded beside its CSV and in its checkpoint."""
+    keys = ("steps", "scale", "budget_of", "eval_episodes", "eval_every")
+    return {"preset": preset, "overrides": repr(sorted(args.get("overrides", {}).items())), **{k: args[k] for k in keys}}
+
+
+def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
+    """
+    Refuse, before any run starts, what would fail or mislead later: a preset that rejects an
+    override, and a finished or checkpointed run whose recorded settings differ from these.
+    """
+    from sb3_speq.presets import make_model
+
+    for system, env_id in sorted({(s, e) for s, e, _ in jobs}):
+        try:  # the constructor's checks, without building the networks
+            make_model(system, env_id, scale=args["scale"], seed=0, device="cpu", _init_setup_model=False, **args["overrides"])
+        except (TypeError, ValueError) as error:
+            raise SystemExit(f"--systems {system} --envs {env_id}: {error}") from None
+    for system, env_id, seed in jobs:
+        name, wanted = run_name(system, env_id, seed, args), run_settings(system, args)
+        out = Path(args["out"])
+        for where in (out / "runs" / f"{name}.json", out / "checkpoints" / name / "state.json"):
+            if where.exists():
+                recorded = json.loads(where.read_text())
+                recorded = recorded.get("settings", wanted) if where.name == "state.json" else recorded
+                if recorded != wanted:
+                    changed = {k: (recorded.get(k), v) for k, v in wanted.items() if recorded.get(k) != v}
+                    raise SystemExit(
+                        f"{name}: {where} was made with other settings (recorded, now): {changed}. "
+                        "Give the variant another --tag, or another --out, or delete the old run"
+                    )
 
 
 def main() -> None:
@@ -552,7 +614,8 @@ def main() -> None:
     run.add_argument(
         "--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
         help="constructor arguments that win over every preset's (Python literals, e.g. "
-        "stabilization_min_steps=35000); needs --tag",
+        "'early_stopping=dict(min_steps=35000)', merged into the preset's dict); needs --tag; a run resumes or "
+        "is skipped only with the settings it was made with",
     )  # fmt: skip
     run.add_argument("--tag", default="", help="names the --set variant: its runs are <system>+<tag>")
     run.add_argument("--out", default="benchmarks/results/reproduce")
@@ -569,10 +632,11 @@ def main() -> None:
     if unknown:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
     overrides = parse_overrides(args.overrides)
-    if overrides and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
-        raise SystemExit(f"--set needs a --tag of letters, digits, '_', '.' or '-' to name the variant, got {args.tag!r}")
+    if (overrides or args.tag) and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        raise SystemExit(f"--tag: letters, digits, '_', '.' or '-' name the variant (--set needs one), got {args.tag!r}")
     settings = vars(args) | {"out": str(out), "overrides": overrides}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
+    check_jobs(jobs, settings)
     if args.workers <= 1:
         for job in jobs:
             print(run_one(*job, settings), flush=True)

@@ -15,6 +15,7 @@ moves with what the phase is for.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from pathlib import Path
 
@@ -23,6 +24,7 @@ import torch as th
 from sb3_speq import SPEQ
 from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq import early_stopping
+from sb3_speq.speq.early_stopping import EarlyStopping
 
 
 def main() -> None:
@@ -40,18 +42,17 @@ def main() -> None:
     model = SPEQ.load(args.model, device="cpu")
     model.load_replay_buffer(args.buffer)
     model.set_random_seed(args.seed)
-    model.stabilization_patience = args.updates + 1  # the metric is recorded, never acted on
-    model.stabilization_check_freq = args.check_freq
-    model.stabilization_restore_best = False
+    # the metric is recorded, never acted on
+    model.early_stopping = EarlyStopping(patience=args.updates + 1, check_freq=args.check_freq, restore_best=False)
     rows: list[dict[str, float]] = []
     check = early_stopping.PhaseValidation.check
 
     def recording_check(self: early_stopping.PhaseValidation, step: int) -> bool:
         stop = check(self, step)
-        metric = self.settings.metric
-        self.settings.metric = "policy"
+        settings = self.settings
+        self.settings = dataclasses.replace(settings, metric="policy")
         policy = self.metric()
-        self.settings.metric = metric
+        self.settings = settings
         bias = q_bias(self.model)
         rows.append({"update": step, "td": self.curve[-1][1], "policy": policy, "q_bias": bias["bias"],
                      "normalized_q_bias": bias["normalized_bias"]})  # fmt: skip

@@ -23,8 +23,7 @@ def main() -> None:
             learning_starts=n_buf,
             stabilization_freq=0,
             seed=0,
-            stabilization_patience=10**9,
-            stabilization_check_freq=1_000,
+            early_stopping={"patience": 10**9, "check_freq": 1_000},
             stabilization_compile=True,
             policy_kwargs={"dropout_rate": 1e-4},
         )

@@ -12,7 +12,7 @@ Several processes (or machines, with an SQL --storage URL) given the same --stor
 fill one study, and ``--trials`` is the study's total: a study resumed from its storage runs only the
 trials it still lacks (counting completed ones), so an interrupted run continues with the same command.
 ``--early-stopping on`` also searches the patience and ``min_delta`` of adaptive
-phases (``stabilization_patience``, N becomes the maximum); ``both`` runs a fixed-N study and an
+phases (``early_stopping``, N becomes the maximum); ``both`` runs a fixed-N study and an
 early-stopping study with the same seeds and draws both Pareto fronts in one figure.
 """
 
@@ -51,15 +51,25 @@ def main() -> None:
     parser.add_argument("--plot", default="pareto_front.png")
     parser.add_argument("--early-stopping", choices=["off", "on", "both"], default="off")
     args = parser.parse_args()
+    if args.trials < 1:
+        parser.error(f"--trials must be >= 1, got {args.trials}")
+    if args.steps <= args.learning_starts:
+        parser.error(
+            f"--steps ({args.steps}) must exceed --learning-starts ({args.learning_starts}): trials would make no update"
+        )
+    if args.storage is not None and args.study_name is None:
+        # a fixed name, so that the same command resumes its study instead of starting a new one
+        args.study_name = f"speq-{args.env}"
+        print(f"--study-name not given: using {args.study_name!r} in {args.storage}")
 
     def objective(trial: optuna.Trial, adaptive: bool) -> tuple[float, float]:
         n_max = trial.suggest_int("stabilization_steps", *args.steps_range, log=True)
         early: dict = {}
         if adaptive:
-            early = {
-                "stabilization_patience": trial.suggest_int("stabilization_patience", max(n_max // 20, 1), n_max, log=True),
-                "stabilization_min_delta": trial.suggest_float("stabilization_min_delta", 0.0, 0.05),
-                "stabilization_check_freq": max(n_max // 20, 1),
+            early["early_stopping"] = {
+                "patience": trial.suggest_int("early_stopping.patience", max(n_max // 20, 1), n_max, log=True),
+                "min_delta": trial.suggest_float("early_stopping.min_delta", 0.0, 0.05),
+                "check_freq": max(n_max // 20, 1),
             }
         model = SPEQ(
             "MlpPolicy",
@@ -110,7 +120,8 @@ def main() -> None:
         print(f"Pareto front, {label} (return up, {args.cost} down):")
         front = sorted(study.best_trials, key=lambda t: t.values[1])
         for trial in front:
-            extra = f" patience={trial.params['stabilization_patience']}" if "stabilization_patience" in trial.params else ""
+            patience = trial.params.get("early_stopping.patience")
+            extra = f" patience={patience}" if patience is not None else ""
             print(
                 f"  F={trial.params['stabilization_freq']:>6} N={trial.params['stabilization_steps']:>6}{extra} "
                 f"return={trial.values[0]:8.1f} {args.cost}={trial.values[1]:.0f}"

@@ -73,10 +73,21 @@ def test_a_trial_without_phases_warns() -> None:
 
 
 def test_patience_and_min_delta_are_searched_for_adaptive_phases() -> None:
-    for params in _sample({"n_timesteps": 300_000, "stabilization_patience": 10_000}, n_trials=5):
-        assert 1_000 <= params["stabilization_patience"] <= 30_000
-        assert 0.0 <= params["stabilization_min_delta"] <= 0.05
+    configured = {"patience": 10_000, "check_freq": 500}
+    for params in _sample({"n_timesteps": 300_000, "early_stopping": configured}, n_trials=5):
+        stopping = params["early_stopping"]
+        assert 1_000 <= stopping["patience"] <= 30_000 and 0.0 <= stopping["min_delta"] <= 0.05
+        assert stopping["check_freq"] == 500  # the configured fields are kept
     for params in _sample({"n_timesteps": 300_000}, n_trials=2):  # fixed-N phases: nothing to search
-        assert "stabilization_patience" not in params and "stabilization_min_delta" not in params
-    for params in _sample({"n_timesteps": 300_000, "stabilization_patience": 10_000, "pinned": {"stabilization_patience"}}, 2):
-        assert "stabilization_patience" not in params and "stabilization_min_delta" in params
+        assert "early_stopping" not in params
+    for params in _sample({"n_timesteps": 300_000, "early_stopping": configured, "pinned": {"early_stopping"}}, 2):
+        assert "early_stopping" not in params
+
+
+def test_a_trial_converts_back_to_the_early_stopping_it_ran() -> None:
+    params = {"stabilization_freq": 1000, "early_stopping.patience": 2000, "early_stopping.min_delta": 0.01}
+    converted = convert_speq_params(params, {"patience": 10_000, "check_freq": 500})
+    assert converted == {
+        "stabilization_freq": 1000,
+        "early_stopping": {"patience": 2000, "check_freq": 500, "min_delta": 0.01},
+    }

@@ -1,0 +1,160 @@
+"""The phase schedule under SB3's own callbacks: checkpoints, callback trees and load() overrides."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium as gym
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback, EveryNTimesteps
+
+from sb3_speq import SPEQ, StabilizationCallback
+
+
+def snippet_model(**overrides: object) -> SPEQ:
+    """The model of the issue's snippets: F = 200, N = 50, 100 random steps."""
+    kwargs: dict = dict(policy_kwargs=dict(net_arch=[32, 32]), learning_starts=100, stabilization_freq=200,
+                        stabilization_steps=50, seed=0)  # fmt: skip
+    return SPEQ("MlpPolicy", "Pendulum-v1", **{**kwargs, **overrides})
+
+
+def counts(model: SPEQ) -> tuple[int, int, int]:
+    return model.n_stabilization_phases, model.critic_updates_stabilization, model.n_scheduled_phases
+
+
+class Log(StabilizationCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.phases: list[int] = []
+
+    def on_phase_end(self, stats: dict[str, float]) -> None:
+        self.phases.append(self.model.num_timesteps)
+
+
+@pytest.mark.parametrize("save_freq", [100, 200, 300])
+@pytest.mark.parametrize("listener", ["none", "before", "after"])
+def test_a_checkpoint_at_any_step_resumes_to_the_phases_of_the_uninterrupted_run(
+    save_freq: int, listener: str, tmp_path: Path
+) -> None:
+    reference = snippet_model()
+    reference.learn(350)
+    model = snippet_model()
+    checkpoint = CheckpointCallback(save_freq, str(tmp_path / "ckpt"), "speq", save_replay_buffer=True)
+    callbacks: list[BaseCallback] = {"none": [checkpoint], "before": [Log(), checkpoint], "after": [checkpoint, Log()]}[
+        listener
+    ]
+    model.learn(250, callback=callbacks)
+    at = save_freq if save_freq <= 250 else 200 if save_freq == 300 else save_freq
+    if save_freq > 250:  # no checkpoint before 250: take one by hand at 250
+        model.save(tmp_path / "ckpt" / "speq_250_steps")
+        model.save_replay_buffer(tmp_path / "ckpt" / "speq_replay_buffer_250_steps")
+        at = 250
+    loaded = SPEQ.load(tmp_path / "ckpt" / f"speq_{at}_steps", env=model.get_env())
+    loaded.load_replay_buffer(tmp_path / "ckpt" / f"speq_replay_buffer_{at}_steps")
+    loaded.learn(350 - at, reset_num_timesteps=False)
+    assert counts(loaded) == counts(reference) == (1, 50, 1)
+
+
+def test_the_issue_snippet_a_checkpoint_at_a_multiple_of_f(tmp_path: Path) -> None:
+    m = snippet_model()
+    m.learn(250, callback=CheckpointCallback(200, str(tmp_path / "ckpt"), "speq", save_replay_buffer=True))
+    assert m.n_stabilization_phases == 1
+    loaded = SPEQ.load(tmp_path / "ckpt" / "speq_200_steps", env=m.get_env())
+    assert loaded.pending_stabilization_phases == 1  # saved before the phase of step 200 ran
+    loaded.load_replay_buffer(tmp_path / "ckpt" / "speq_replay_buffer_200_steps")
+    loaded.learn(150, reset_num_timesteps=False)
+    reference = snippet_model()
+    reference.learn(350)
+    assert counts(loaded) == counts(reference) == (1, 50, 1)
+
+
+def critics(model: SPEQ) -> list[th.Tensor]:
+    return [p.detach().clone() for p in model.critic.parameters()]
+
+
+def test_one_schedule_whatever_the_callback_tree() -> None:
+    def run(make_callback):  # type: ignore[no-untyped-def]
+        log = Log()
+        model = snippet_model()
+        model.learn(450, callback=make_callback(log))
+        return model, log
+
+    reference, _ = run(lambda log: None)
+    assert counts(reference) == (2, 100, 2)
+    trees = {
+        "alone": lambda log: log,
+        "list": lambda log: [log],
+        "CallbackList": lambda log: CallbackList([log]),  # the issue's snippet: 4 phases before
+        "nested lists": lambda log: CallbackList([CallbackList([log]), StabilizationCallback()]),
+        "EveryNTimesteps": lambda log: EveryNTimesteps(50, log),
+        "EvalCallback": lambda log: EvalCallback(
+            gym.make("Pendulum-v1"), callback_on_new_best=log, eval_freq=1000, n_eval_episodes=1, verbose=0
+        ),  # fmt: skip
+    }
+    for name, make in trees.items():
+        model, log = run(make)
+        assert counts(model) == counts(reference), name
+        assert log.phases == [200, 400], name  # every listener hears about every phase, once
+        for a, b in zip(critics(model), critics(reference)):
+            assert th.equal(a, b), name
+
+
+def test_phases_run_by_hand_are_counted_apart_from_the_schedule() -> None:
+    model = snippet_model()
+    model.learn(150)
+    model.stabilize(10)
+    model.learn(100, reset_num_timesteps=False)  # the schedule's phase at 200 still runs
+    assert (model.n_stabilization_phases, model.n_scheduled_phases, model.critic_updates_stabilization) == (2, 1, 60)
+
+
+def test_load_overrides_of_f_keep_the_phases_owed_not_the_past_ones(tmp_path: Path) -> None:
+    model = snippet_model()
+    model.learn(1000)
+    model.save(tmp_path / "model")
+    model.save_replay_buffer(tmp_path / "rb")
+    loaded = SPEQ.load(tmp_path / "model", env=model.get_env(), stabilization_freq=100)
+    loaded.load_replay_buffer(tmp_path / "rb")
+    assert loaded.pending_stabilization_phases == 0  # not 5 more for the multiples of 100 already passed
+    loaded.learn(200, reset_num_timesteps=False)
+    assert loaded.n_stabilization_phases - model.n_stabilization_phases == 2  # at 1100 and 1200
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ({"stabilization_freq": -1}, r"stabilization_freq must be an integer >= 0, got -1"),
+        ({"stabilization_steps": 1.5}, r"stabilization_steps must be an integer >= 0, got 1.5"),
+        ({"stabilization_impl": "bogus"}, r"stabilization_impl must be one of \('fast', 'reference'\), got 'bogus'"),
+        ({"tau": 2.0}, r"tau must be a number in \[0.0, 1.0\], got 2.0"),
+        ({"early_stopping": {"patience": 10, "check_freq": 0}}, r"early_stopping.check_freq must be an integer >= 1, got 0"),
+        ({"stabilization_patience": -5}, r"\['stabilization_patience'\] are not SPEQ arguments"),
+        ({"stabilization_metric": "bogus"}, r"\['stabilization_metric'\] are not SPEQ arguments"),
+    ],
+)
+def test_load_checks_what_the_constructor_checks(overrides: dict, message: str, tmp_path: Path) -> None:
+    snippet_model().save(tmp_path / "model")
+    with pytest.raises(ValueError, match=message):
+        SPEQ.load(tmp_path / "model", **overrides)
+    if not any(k.startswith("stabilization_") and k not in ("stabilization_freq", "stabilization_steps",
+                                                             "stabilization_impl") for k in overrides):  # fmt: skip
+        with pytest.raises(ValueError, match=message):
+            snippet_model(**overrides)
+
+
+def test_a_model_saved_with_the_flat_settings_of_earlier_versions_loads(tmp_path: Path) -> None:
+    model = snippet_model()
+    model.learn(200, callback=CheckpointCallback(200, str(tmp_path), "old"))  # saved with the phase of 200 owed
+    old = snippet_model()
+    old.learn(200)
+    # what an earlier version saved: flat early-stopping arguments and a count of pending phases
+    state = old.__dict__
+    del state["early_stopping"], state["n_scheduled_phases"], state["_schedule_key"]
+    flat = {"patience": 300, "check_freq": 100, "min_steps": 0, "min_delta": 0.0, "metric": "td", "val_fraction": 0.05,
+            "restore_best": False}  # fmt: skip
+    state.update({f"stabilization_{k}": v for k, v in flat.items()}, pending_stabilization_phases=1, num_timesteps=200)
+    old.save(tmp_path / "old")
+    loaded = SPEQ.load(tmp_path / "old")
+    assert loaded.early_stopping is not None and loaded.early_stopping.restore_best is False
+    assert loaded.early_stopping.patience == 300 and loaded.pending_stabilization_phases == 1
+    assert not any(k.startswith("stabilization_patience") for k in vars(loaded))
