@@ -9,6 +9,20 @@ nav:
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
   - Reproducing the paper: results.md
+  - API reference: api.md
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          options:
+            docstring_style: sphinx
+            show_source: false
+            show_root_heading: true
+            show_signature_annotations: true
+            separate_signature: true
+            merge_init_into_class: true
+            heading_level: 3
 markdown_extensions:
   - tables
   - admonition

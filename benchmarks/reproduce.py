@@ -633,7 +633,8 @@ def main() -> None:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
     overrides = parse_overrides(args.overrides)
     if (overrides or args.tag) and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
-        raise SystemExit(f"--tag: letters, digits, '_', '.' or '-' name the variant (--set needs one), got {args.tag!r}")
+        need = "--set needs a --tag" if overrides and not args.tag else "--tag"
+        raise SystemExit(f"{need}: letters, digits, '_', '.' or '-' to name the variant, got {args.tag!r}")
     settings = vars(args) | {"out": str(out), "overrides": overrides}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
     check_jobs(jobs, settings)

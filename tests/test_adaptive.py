@@ -216,3 +216,71 @@ def test_validation_floor_and_cap() -> None:
     model = adaptive()
     validation = PhaseValidation(model, model.early_stopping, 10_000)
     assert len(validation.positions) == 200  # the floor, capped at half of the 400 filled positions
+
+
+# ------------------------------------------------------------------ early stopping meets odd data
+
+
+def test_a_buffer_that_cannot_hold_out_a_set_is_refused_at_construction() -> None:
+    from stable_baselines3 import HerReplayBuffer
+
+    with pytest.raises(
+        ValueError, match=r"early_stopping needs SB3's ReplayBuffer .* got replay_buffer_class=HerReplayBuffer"
+    ):
+        SPEQ("MlpPolicy", "Pendulum-v1", replay_buffer_class=HerReplayBuffer, **tiny_kwargs(early_stopping={"patience": 10}))
+
+
+def test_the_held_out_td_error_uses_the_n_step_targets_the_phase_trains_on() -> None:
+    model = adaptive(n_steps=3)
+    validation = PhaseValidation(model, model.early_stopping, 10_000)
+    state = np.random.get_state()
+    samples = model.replay_buffer._get_samples(validation.positions)  # type: ignore[union-attr]
+    np.random.set_state(state)
+    rewards = th.cat([chunk["rewards"] for chunk in validation._data])  # type: ignore[misc]
+    discounts = th.cat([chunk["discounts"] for chunk in validation._data])  # type: ignore[misc]
+    assert th.equal(rewards, samples.rewards)
+    assert th.equal(discounts, samples.discounts * (1 - samples.dones))  # type: ignore[operator]
+    one_step = th.as_tensor(model.replay_buffer.rewards[validation.positions, 0]).reshape(-1, 1)  # type: ignore[union-attr]
+    assert not th.allclose(rewards, one_step)  # n-step returns, not single rewards
+    assert (discounts < 0.98).any()  # gamma^3 where the 3 steps are in one episode, not gamma
+
+
+def test_a_non_finite_held_out_value_raises_as_a_training_loss_does() -> None:
+    from sb3_speq import NonFiniteLossError
+
+    model = adaptive()
+    model.replay_buffer.rewards[:] = np.nan  # type: ignore[union-attr]
+    with pytest.raises(NonFiniteLossError, match=r"held-out validation td is nan in stabilization phase 1 after 0 updates"):
+        model.stabilize(500)
+
+
+def test_stopped_early_only_when_updates_were_left(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = adaptive(verbose=1)
+    scripted(monkeypatch, [3.0, 2.0, 1.0, 1.0])  # the plateau check (300 - 200 >= patience 100) lands on update 300 of 300
+    model.early_stopping = early_stopping.EarlyStopping(patience=100, check_freq=100)
+    stats = model.stabilize(300)
+    assert stats["updates"] == 300 and stats["stopped_early"] == 0.0
+    assert "ran all 300" in capsys.readouterr().out
+
+
+def test_the_floor_and_the_cap_count_transitions() -> None:
+    from stable_baselines3.common.env_util import make_vec_env
+
+    env = make_vec_env("Pendulum-v1", n_envs=4, seed=0)
+    model = SPEQ(
+        "MlpPolicy", env, **tiny_kwargs(learning_starts=10_000, stabilization_freq=0, early_stopping={"patience": 10})
+    )
+    model.learn(3_000)  # 750 positions of 4 transitions
+    validation = PhaseValidation(model, model.early_stopping, 10_000)
+    assert len(validation.positions) * 4 == early_stopping.VALIDATION_MIN  # 320 positions, not 1,280 (or half the buffer)
+
+
+def test_no_training_on_the_slot_sb3_never_samples() -> None:
+    model = adaptive(buffer_size=300, optimize_memory_usage=True, replay_buffer_kwargs={"handle_timeout_termination": False})
+    buffer = model.replay_buffer
+    assert buffer is not None and buffer.full
+    validation = PhaseValidation(model, model.early_stopping, 10_000)
+    assert buffer.pos not in validation.train_positions and buffer.pos not in validation.positions
+    assert len(validation.train_positions) + len(validation.positions) == buffer.buffer_size - 1

@@ -59,9 +59,7 @@ def test_interrupted_phase_counts_every_applied_update(impl: str, monkeypatch: p
     model.learn(100)
     before = model.critic_updates_stabilization, model.total_gradient_steps
     calls = []
-    target = (
-        (stabilization.FastStabilization, "update") if impl == "fast" else (sys.modules[SPEQ.__module__], "reference_update")
-    )
+    target = (stabilization.FastStabilization, "update") if impl == "fast" else (stabilization, "reference_update")
     original = getattr(*target)
 
     def interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]
@@ -142,9 +140,9 @@ def test_callback_stopping_at_a_boundary_keeps_the_phase(tmp_path: Path) -> None
     loaded.learn(100, reset_num_timesteps=False)
     assert loaded.n_stabilization_phases == 3  # the one at 200, then 300
     assert loaded.critic_updates_stabilization == 3 * 20
-    # a new run (reset_num_timesteps=True) does not inherit a previous run's pending phase
+    # a new run (reset_num_timesteps=True, as RL Zoo's -i) counts from step 0 and first runs the phase owed
     model.learn(50)
-    assert model.n_stabilization_phases == 1 and model.pending_stabilization_phases == 0
+    assert model.n_stabilization_phases == 2 and model.pending_stabilization_phases == 0
 
 
 def test_stabilize_zero_is_not_a_phase() -> None:

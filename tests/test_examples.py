@@ -51,8 +51,8 @@ def test_docs_build(tmp_path: Path) -> None:
     assert (tmp_path / "site" / "speq" / "index.html").exists()
 
 
-def _tune(*args: str) -> str:
-    """Run examples/tune_speq.py with tiny settings (and ``args``); return its stdout."""
+def _tune(*args: str, ok: bool = True) -> str:
+    """Run examples/tune_speq.py with tiny settings (and ``args``); return its stdout (its stderr if not ``ok``)."""
     result = subprocess.run(
         [
             sys.executable,
@@ -65,6 +65,9 @@ def _tune(*args: str) -> str:
         timeout=600,
         check=False,
     )  # fmt: skip
+    if not ok:
+        assert result.returncode != 0
+        return result.stderr
     assert result.returncode == 0, result.stderr[-2000:]
     return result.stdout
 
@@ -88,3 +91,21 @@ def test_tune_example_resumes_a_study_to_its_total(tmp_path: Path) -> None:
     study = optuna.load_study(study_name="resume", storage=JournalStorage(JournalFileBackend(str(storage))))
     assert len(study.trials) == 2
     assert all(trial.state == optuna.trial.TrialState.COMPLETE for trial in study.trials)
+
+
+def test_tune_example_without_a_study_name_resumes_the_same_study(tmp_path: Path) -> None:
+    storage = tmp_path / "study.log"
+    for _ in range(2):  # the same command twice: one study, not two
+        stdout = _tune("--steps", "200", "--trials", "1", "--storage", str(storage), "--plot", str(tmp_path / "f.png"))
+    assert "using 'speq-Pendulum-v1'" in stdout
+    import optuna
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    summaries = optuna.get_all_study_summaries(JournalStorage(JournalFileBackend(str(storage))))
+    assert [(s.study_name, s.n_trials) for s in summaries] == [("speq-Pendulum-v1", 1)]
+
+
+def test_tune_example_refuses_bad_budgets() -> None:
+    assert "--trials must be >= 1, got -1" in _tune("--trials", "-1", ok=False)
+    assert "must exceed --learning-starts (100)" in _tune("--steps", "50", ok=False)

@@ -66,7 +66,7 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
 def test_a_variant_of_a_preset(tmp_path: Path) -> None:
     # --set overrides the preset's arguments; --tag names the variant in files, CSVs and the report
     out = ["--out", str(tmp_path), "--threads", "1"]
-    variant = ["--set", "stabilization_min_steps=1000", "--tag", "warmup"]
+    variant = ["--set", "early_stopping=dict(min_steps=1000)", "--tag", "warmup"]
     harness("run", "--systems", "speq_adaptive", *variant, *COMMON, *out)
     run = rows(tmp_path / "runs" / "speq_adaptive+warmup__Pendulum-v1__0.csv")
     assert {r["system"] for r in run} == {"speq_adaptive+warmup"}
@@ -105,3 +105,37 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     # after each phase (every F = 200 steps), and at the end after the last online update
     assert [int(r["env_steps"]) for r in run] == [100, 200, 200, 300, 400, 400, 500, 600, 600, 600]
     assert not state.parent.exists()  # a finished run leaves no checkpoint behind
+
+
+def refused(*args: str) -> str:
+    """Run the harness, expect it to refuse before any run; return its error."""
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), *args]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=300, check=False)
+    assert result.returncode != 0, result.stdout
+    return result.stderr
+
+
+def test_changed_settings_refuse_to_resume_or_skip(tmp_path: Path) -> None:
+    out = ["--out", str(tmp_path), "--threads", "1"]
+    variant = ["--systems", "speq", "--tag", "small", *COMMON, *out]
+    harness("run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant)
+    recorded = json.loads((tmp_path / "runs" / "speq+small__Pendulum-v1__0.json").read_text())
+    assert recorded["preset"] == "speq" and "net_arch" in recorded["overrides"] and recorded["steps"] == 200
+    # the same tag with other settings: neither skipped as done nor resumed, and it says why
+    error = refused("run", "--set", "policy_kwargs=dict(net_arch=[8])", *variant)
+    assert "speq+small__Pendulum-v1__0" in error and "other settings" in error and "net_arch" in error
+    assert "other settings" in refused("run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant[:-6], "--steps", "400",
+                                       *COMMON[6:], *out)  # fmt: skip
+    assert "(done)" in harness("run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant).stdout
+
+
+def test_bad_sets_and_tags_are_refused_before_any_run(tmp_path: Path) -> None:
+    out = ["--out", str(tmp_path), "--threads", "1", *COMMON]
+    assert "the harness sets seed itself (--seeds)" in refused("run", "--set", "seed=3", "--tag", "s", *out)
+    assert "--tag" in refused("run", "--systems", "speq", "--tag", "a/b", *out)
+    assert "--tag" in refused("run", "--systems", "speq", "--tag", "a b", *out)
+    assert "is not a Python literal" in refused("run", "--set", "policy_kwargs=dict(net_arch=", "--tag", "t", *out)
+    # SB3's SAC has no early_stopping: refused before the speq run listed first has started
+    error = refused("run", "--systems", "speq", "sac", "--set", "early_stopping=None", "--tag", "t", *out)
+    assert "--systems sac" in error and "early_stopping" in error
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "checkpoints").exists()

@@ -14,8 +14,8 @@ from sb3_speq import SPEQ, StabilizationCallback
 
 def snippet_model(**overrides: object) -> SPEQ:
     """The model of the issue's snippets: F = 200, N = 50, 100 random steps."""
-    kwargs: dict = dict(policy_kwargs=dict(net_arch=[32, 32]), learning_starts=100, stabilization_freq=200,
-                        stabilization_steps=50, seed=0)  # fmt: skip
+    kwargs: dict = {"policy_kwargs": {"net_arch": [32, 32]}, "learning_starts": 100, "stabilization_freq": 200,
+                    "stabilization_steps": 50, "seed": 0}  # fmt: skip
     return SPEQ("MlpPolicy", "Pendulum-v1", **{**kwargs, **overrides})
 
 
@@ -90,7 +90,7 @@ def test_one_schedule_whatever_the_callback_tree() -> None:
         "EveryNTimesteps": lambda log: EveryNTimesteps(50, log),
         "EvalCallback": lambda log: EvalCallback(
             gym.make("Pendulum-v1"), callback_on_new_best=log, eval_freq=1000, n_eval_episodes=1, verbose=0
-        ),  # fmt: skip
+        ),
     }
     for name, make in trees.items():
         model, log = run(make)
@@ -126,7 +126,7 @@ def test_load_overrides_of_f_keep_the_phases_owed_not_the_past_ones(tmp_path: Pa
         ({"stabilization_freq": -1}, r"stabilization_freq must be an integer >= 0, got -1"),
         ({"stabilization_steps": 1.5}, r"stabilization_steps must be an integer >= 0, got 1.5"),
         ({"stabilization_impl": "bogus"}, r"stabilization_impl must be one of \('fast', 'reference'\), got 'bogus'"),
-        ({"tau": 2.0}, r"tau must be a number in \[0.0, 1.0\], got 2.0"),
+        ({"tau": 2.0}, r"tau must be a number in \[0, 1\], got 2.0"),
         ({"early_stopping": {"patience": 10, "check_freq": 0}}, r"early_stopping.check_freq must be an integer >= 1, got 0"),
         ({"stabilization_patience": -5}, r"\['stabilization_patience'\] are not SPEQ arguments"),
         ({"stabilization_metric": "bogus"}, r"\['stabilization_metric'\] are not SPEQ arguments"),

@@ -133,3 +133,28 @@ def test_adaptive_phase_keys_from_the_command_line(tmp_path: Path) -> None:
     model = SPEQ.load(tmp_path / "logs" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
     assert model.early_stopping is not None
     assert (model.early_stopping.patience, model.early_stopping.check_freq) == (10, 10)
+
+
+def test_continuing_from_a_checkpoint_at_a_multiple_of_f_keeps_every_phase(tmp_path: Path) -> None:
+    # uninterrupted: 400 env steps, phases at 200 and 400
+    zoo("train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "400", "-f", "full", "-params", *TINY, cwd=tmp_path)
+    full = SPEQ.load(tmp_path / "full" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    # interrupted: a checkpoint at 200 (a multiple of F, saved before that step's phase), then -i for
+    # the remaining 200 (RL Zoo counts them from 0: its phase at 200 is the uninterrupted run's 400)
+    args = ["train", "--algo", "speq", "--env", "Pendulum-v1", "-f", "part", "-params", *TINY]
+    zoo(*args, "-n", "250", "--save-freq", "200", "--save-replay-buffer", cwd=tmp_path)
+    checkpoint = tmp_path / "part" / "speq" / "Pendulum-v1_1" / "rl_model_200_steps.zip"
+    assert SPEQ.load(checkpoint).pending_stabilization_phases == 1
+    zoo(*args, "-n", "200", "-i", str(checkpoint), cwd=tmp_path)
+    resumed = SPEQ.load(tmp_path / "part" / "speq" / "Pendulum-v1_2" / "Pendulum-v1.zip")
+    assert resumed.n_stabilization_phases == full.n_stabilization_phases == 2
+    assert resumed.critic_updates_stabilization == full.critic_updates_stabilization == 60
+
+
+def test_continuing_with_a_bad_override_fails_before_training(trained: Path) -> None:
+    model = trained / "logs" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip"
+    command = [str(Path(sys.executable).parent / "rl_zoo3"), "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "100"]
+    command += ["-f", "logs", "-i", str(model), "-params", *TINY, "early_stopping:dict(patience=10, check_freq=0)"]
+    result = subprocess.run(command, cwd=trained, capture_output=True, text=True, timeout=120, env=ENV, check=False)
+    assert result.returncode != 0  # it hung for ever before
+    assert "early_stopping.check_freq must be an integer >= 1, got 0" in result.stderr

@@ -21,7 +21,7 @@ def check_number(
     if number and (value > low if open_low else value >= low) and value <= high:
         return
     what = "an integer" if integer else "a number"
-    bounds = f">= {low}" if high == math.inf else f"in {'(' if open_low else '['}{low}, {high}]"
+    bounds = f">= {low:g}" if high == math.inf else f"in {'(' if open_low else '['}{low:g}, {high:g}]"
     raise ValueError(f"{name} must be {what} {bounds}, got {value!r}")
 
 

@@ -54,8 +54,12 @@ def check_settings(values: dict[str, Any]) -> None:
         check_choice(name, values[name], choices)
     check_number("tau", values["tau"], 0.0, 1.0)
     if values["n_target_critics"] is not None:
+        check_number("n_target_critics", values["n_target_critics"], 1, integer=True)
         n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
-        check_number("n_target_critics", values["n_target_critics"], 1, n_critics, integer=True)
+        if values["n_target_critics"] > n_critics:
+            raise ValueError(
+                f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {values['n_target_critics']}"
+            )
     if EarlyStopping.parse(values["early_stopping"]) is not None:
         buffer_class = values["replay_buffer_class"] or ReplayBuffer
         if not issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) or buffer_class.__name__ == "HerReplayBuffer":
@@ -502,9 +506,13 @@ class SPEQ(SAC):
         tb_log_name: str = "run",
         progress_bar: bool = False,
     ) -> tuple[int, BaseCallback]:
-        if reset_num_timesteps:  # a new run: phases due in the previous one are not carried over
-            self.n_scheduled_phases = 0
-        return super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        owed = self.pending_stabilization_phases
+        total, callback = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if reset_num_timesteps:
+            # a new run counts its phases from step 0; the phases owed when the last one stopped (a
+            # checkpoint, a stop at a boundary: RL Zoo's -i always resets) still run first, on the buffer they were due on
+            self.n_scheduled_phases = -owed
+        return total, callback
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
