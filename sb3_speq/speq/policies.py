@@ -210,62 +210,34 @@ class SPEQPolicy(SACPolicy):
     critic: DropoutEnsembleCritic  # type: ignore[assignment]
     critic_target: DropoutEnsembleCritic  # type: ignore[assignment]
 
+    #: the features extractor when ``features_extractor_class`` is not given
+    default_features_extractor: type[BaseFeaturesExtractor] = FlattenExtractor
+
     def __init__(
         self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        net_arch: list[int] | dict[str, list[int]] | None = None,
-        activation_fn: type[nn.Module] = nn.ReLU,
-        use_sde: bool = False,
-        log_std_init: float = -3,
-        use_expln: bool = False,
-        clip_mean: float = 2.0,
-        features_extractor_class: type[BaseFeaturesExtractor] = FlattenExtractor,
-        features_extractor_kwargs: dict[str, Any] | None = None,
-        normalize_images: bool = True,
-        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
-        optimizer_kwargs: dict[str, Any] | None = None,
-        n_critics: int = 2,
-        share_features_extractor: bool = False,
+        *args: Any,
         dropout_rate: float = 0.01,
         layer_norm: bool = True,
         target_dropout: bool = True,
         dropout_method: str = "auto",
+        **kwargs: Any,
     ):
         if not 0.0 <= dropout_rate < 1.0:
             raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
         if dropout_method not in DROPOUT_METHODS:
             raise ValueError(f"policy_kwargs['dropout_method'] must be one of {DROPOUT_METHODS}, got {dropout_method!r}")
-        if n_critics < 1:
-            raise ValueError(f"policy_kwargs['n_critics'] must be >= 1, got {n_critics!r}")
-        self.dropout_rate = dropout_rate
-        self.layer_norm = layer_norm
-        self.target_dropout = target_dropout
-        self.dropout_method = dropout_method
-        optimizer_kwargs = dict(optimizer_kwargs or {})
+        if kwargs.get("n_critics", 2) < 1:
+            raise ValueError(f"policy_kwargs['n_critics'] must be >= 1, got {kwargs['n_critics']!r}")
+        self.dropout_rate, self.layer_norm = dropout_rate, layer_norm
+        self.target_dropout, self.dropout_method = target_dropout, dropout_method
+        kwargs.setdefault("features_extractor_class", self.default_features_extractor)
+        kwargs["optimizer_kwargs"] = optimizer_kwargs = dict(kwargs.get("optimizer_kwargs") or {})
+        optimizer_class = kwargs.get("optimizer_class", th.optim.Adam)
         if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & optimizer_kwargs.keys():
             # Same update rule in one kernel per step; measured 3x faster than the per-tensor loop
             # torch uses by default on CPU (docs/performance.md)
             optimizer_kwargs["fused"] = True
-        super().__init__(
-            observation_space,
-            action_space,
-            lr_schedule,
-            net_arch=net_arch,
-            activation_fn=activation_fn,
-            use_sde=use_sde,
-            log_std_init=log_std_init,
-            use_expln=use_expln,
-            clip_mean=clip_mean,
-            features_extractor_class=features_extractor_class,
-            features_extractor_kwargs=features_extractor_kwargs,
-            normalize_images=normalize_images,
-            optimizer_class=optimizer_class,
-            optimizer_kwargs=optimizer_kwargs,
-            n_critics=n_critics,
-            share_features_extractor=share_features_extractor,
-        )
+        super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
@@ -302,18 +274,7 @@ class CnnPolicy(SPEQPolicy):
     parameters). Same parameters as :class:`SPEQPolicy`.
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        *args: Any,
-        features_extractor_class: type[BaseFeaturesExtractor] = NatureCNN,
-        **kwargs: Any,
-    ):
-        super().__init__(  # type: ignore[misc]
-            observation_space, action_space, lr_schedule, *args, features_extractor_class=features_extractor_class, **kwargs
-        )
+    default_features_extractor = NatureCNN
 
 
 class MultiInputPolicy(SPEQPolicy):
@@ -322,15 +283,4 @@ class MultiInputPolicy(SPEQPolicy):
     ``CombinedExtractor`` as the default features extractor. Same parameters as :class:`SPEQPolicy`.
     """
 
-    def __init__(
-        self,
-        observation_space: spaces.Space,
-        action_space: spaces.Box,
-        lr_schedule: Schedule,
-        *args: Any,
-        features_extractor_class: type[BaseFeaturesExtractor] = CombinedExtractor,
-        **kwargs: Any,
-    ):
-        super().__init__(  # type: ignore[misc]
-            observation_space, action_space, lr_schedule, *args, features_extractor_class=features_extractor_class, **kwargs
-        )
+    default_features_extractor = CombinedExtractor
