@@ -27,13 +27,7 @@ import optuna
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_speq import SPEQ
-
-
-def make_storage(storage: str | None) -> optuna.storages.BaseStorage | str | None:
-    """A ``.log`` path is a journal file (safe for several local processes); anything else a URL."""
-    if storage is not None and storage.endswith(".log"):
-        return optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend(storage))
-    return storage
+from sb3_speq.zoo.storage import HEARTBEAT_INTERVAL, StorageError, open_storage, open_study
 
 
 def main() -> None:
@@ -47,7 +41,12 @@ def main() -> None:
     parser.add_argument("--steps-range", type=int, nargs=2, default=[100, 5_000], help="N search range (log scale)")
     parser.add_argument("--eval-episodes", type=int, default=5)
     parser.add_argument("--storage", default=None, help="journal .log file or database URL")
-    parser.add_argument("--study-name", default=None)
+    parser.add_argument("--study-name", default=None, help="default with --storage: speq-<env>")
+    parser.add_argument(
+        "--heartbeat", type=int, default=HEARTBEAT_INTERVAL,
+        help="database storage: seconds between heartbeats; a killed worker's trial fails after two missed ones "
+        "and is retried (0: off)",
+    )  # fmt: skip
     parser.add_argument("--plot", default="pareto_front.png")
     parser.add_argument("--early-stopping", choices=["off", "on", "both"], default="off")
     args = parser.parse_args()
@@ -90,16 +89,23 @@ def main() -> None:
         cost = float(model.total_gradient_steps) if args.cost == "gradient_steps" else seconds
         return float(mean_return), cost
 
+    # checked before any trial: a bad URL, a server that is down or refuses the password
+    try:
+        storage = None if args.storage is None else open_storage(args.storage, heartbeat_interval=args.heartbeat or None)
+    except StorageError as error:
+        parser.error(str(error))
     modes = {"off": [False], "on": [True], "both": [False, True]}[args.early_stopping]
     studies = {}
     for adaptive in modes:
         name = None if args.study_name is None else args.study_name + ("-early-stopping" if adaptive else "")
-        study = optuna.create_study(
-            directions=["maximize", "minimize"],
-            storage=make_storage(args.storage),
-            study_name=name,
-            load_if_exists=name is not None,
-        )
+        if args.storage is None:
+            study = optuna.create_study(directions=["maximize", "minimize"])
+        else:
+            assert name is not None and storage is not None
+            try:
+                study = open_study(storage, name, directions=["maximize", "minimize"])
+            except StorageError as error:
+                parser.error(str(error))
         complete = (optuna.trial.TrialState.COMPLETE,)
         missing = max(0, args.trials - len(study.get_trials(deepcopy=False, states=complete)))
         study.optimize(

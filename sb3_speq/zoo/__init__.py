@@ -12,6 +12,7 @@ explicitly through the ``sb3-speq-zoo`` command.
 from __future__ import annotations
 
 import functools
+import os
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,7 @@ def register() -> None:
     if not getattr(manager, "_sb3_speq_patched", False):
         manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
         manager.objective = _keep_policy_kwargs(manager.objective)  # type: ignore[method-assign]
+        manager.hyperparameters_optimization = _distributed_storage(manager.hyperparameters_optimization)  # type: ignore[method-assign]
         manager._sb3_speq_patched = True  # type: ignore[attr-defined]
 
 
@@ -58,6 +60,43 @@ def _default_config(init: Any) -> Any:
         if config is None and algo in ZOO_ALGOS:
             config = str(hyperparams_path(algo))
         init(self, args, algo, *rest, config=config, **kwargs)
+
+    return wrapper
+
+
+def _distributed_storage(optimize: Any) -> Any:
+    """
+    With a database ``--storage``, open it with :func:`sb3_speq.zoo.storage.open_storage` (clear
+    errors, tables created safely by workers that start at once, heartbeats that fail and retry a
+    killed worker's trial) and create or load the study with :func:`~sb3_speq.zoo.storage.open_study`.
+    ``SB3_SPEQ_HEARTBEAT_INTERVAL`` sets the heartbeat in seconds (0: off).
+    """
+
+    @functools.wraps(optimize)
+    def wrapper(self: Any) -> Any:
+        if self.algo not in ZOO_ALGOS or self.storage is None or self.storage.endswith(".log"):
+            return optimize(self)
+        import optuna
+
+        from sb3_speq.zoo.storage import HEARTBEAT_INTERVAL, open_storage, open_study
+
+        interval = int(os.environ.get("SB3_SPEQ_HEARTBEAT_INTERVAL", HEARTBEAT_INTERVAL)) or None
+        storage = open_storage(self.storage, heartbeat_interval=interval)
+        original = optuna.create_study
+
+        def create_study(*, study_name: str | None = None, direction: str = "maximize", **kwargs: Any) -> optuna.Study:
+            if study_name is None:
+                raise ValueError(
+                    "--study-name is needed with a database --storage: without it every worker makes its own study"
+                )
+            kwargs.pop("storage", None), kwargs.pop("load_if_exists", None)
+            return open_study(storage, study_name, [direction], **kwargs)
+
+        optuna.create_study = create_study  # type: ignore[assignment]
+        try:
+            return optimize(self)
+        finally:
+            optuna.create_study = original
 
     return wrapper
 

@@ -1,0 +1,125 @@
+"""
+Optuna storage for tuning across machines: one study in a relational database (PostgreSQL, MySQL,
+SQLite) filled by many workers, with heartbeats so that a killed worker's trial fails and is retried.
+
+    from sb3_speq.zoo.storage import open_storage, open_study
+    storage = open_storage("postgresql+psycopg://optuna:secret@db-host/optuna", heartbeat_interval=60)
+    study = open_study(storage, "speq-hopper", directions=["maximize"])
+
+A ``.log`` path is a journal file instead (several processes on one machine, no heartbeat).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import optuna
+
+#: seconds between two heartbeats of a running trial (a trial is stale after ``grace_period``)
+HEARTBEAT_INTERVAL = 60
+#: times a failed (stale) trial's parameters are tried again
+MAX_RETRY = 3
+
+
+class StorageError(ValueError):
+    """The storage URL does not parse, its server cannot be reached, or it refuses the credentials."""
+
+
+def open_storage(
+    url: str,
+    heartbeat_interval: int | None = HEARTBEAT_INTERVAL,
+    grace_period: int | None = None,
+    max_retry: int | None = MAX_RETRY,
+) -> optuna.storages.BaseStorage:
+    """
+    An Optuna storage for ``url``, checked before anything is created in it.
+
+    For a database URL, the server is reached once first (a clear :class:`StorageError` when the
+    URL does not parse, the server is down or the credentials are wrong), Optuna's tables are
+    created safely when several workers start at once on a fresh database (a worker that loses the
+    race for ``CREATE TABLE`` tries again and finds them), and heartbeats are on: a trial whose
+    worker stopped beating for ``grace_period`` seconds becomes FAIL the next time any worker
+    starts a trial, and ``RetryFailedTrialCallback`` enqueues its parameters again.
+
+    :param url: a SQLAlchemy URL (``postgresql+psycopg://user:password@host:port/db``) or a journal
+        ``.log`` path
+    :param heartbeat_interval: seconds between heartbeats (``None``: no heartbeat)
+    :param grace_period: seconds without a heartbeat before a trial is stale (default: twice the interval)
+    :param max_retry: how many times the parameters of a failed trial are tried again
+    :return: the storage
+    """
+    if url.endswith(".log"):
+        from optuna.storages.journal import JournalFileBackend
+
+        return optuna.storages.JournalStorage(JournalFileBackend(url))
+    import sqlalchemy
+    from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError, ProgrammingError
+
+    try:
+        parsed = sqlalchemy.engine.make_url(url)
+        engine = sqlalchemy.create_engine(parsed)
+    except (ArgumentError, NoSuchModuleError, ValueError) as error:
+        raise StorageError(f"storage: {url!r} is not a database URL ({error})") from None
+    try:
+        with engine.connect():
+            pass
+    except DBAPIError as error:
+        message = str(error.orig).strip().splitlines()[0] if error.orig is not None else str(error)
+        if "password" in message or "authentication" in message:
+            reason = f"the server refused the credentials of user {parsed.username!r}"
+        else:
+            reason = "the server cannot be reached (is it running, and is the port open?)"
+        raise StorageError(f"storage {parsed.render_as_string(hide_password=True)}: {reason}: {message}") from None
+    finally:
+        engine.dispose()
+    kwargs: dict[str, Any] = {"heartbeat_interval": heartbeat_interval, "grace_period": grace_period}
+    if heartbeat_interval and hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # Optuna >= 4.9
+        kwargs["heartbeat_stale_trial_callback"] = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=max_retry)
+    elif heartbeat_interval:
+        kwargs["failed_trial_callback"] = optuna.storages.RetryFailedTrialCallback(max_retry=max_retry)
+    for _ in range(4):
+        try:
+            return optuna.storages.RDBStorage(url, **kwargs)
+        except (IntegrityError, ProgrammingError):  # another worker is creating the same tables right now
+            time.sleep(0.2 + random.random())
+    return optuna.storages.RDBStorage(url, **kwargs)  # the fifth try raises what it meets
+
+
+def open_study(
+    storage: optuna.storages.BaseStorage | str,
+    study_name: str,
+    directions: Sequence[str],
+    **kwargs: Any,
+) -> optuna.Study:
+    """
+    Create the study, or load it if another worker (or an earlier run) created it, and refuse one
+    that exists with other directions (nothing in it is changed then).
+
+    :param storage: from :func:`open_storage`, or a URL
+    :param study_name: the study's name, shared by every worker
+    :param directions: ``"maximize"`` / ``"minimize"`` per objective
+    :param kwargs: passed to ``optuna.create_study`` (``sampler``, ``pruner``)
+    :return: the study
+    """
+    if isinstance(storage, str):
+        storage = open_storage(storage)
+    wanted = [optuna.study.StudyDirection[d.upper()] for d in directions]
+    try:
+        existing = optuna.load_study(study_name=study_name, storage=storage)
+    except KeyError:
+        existing = None
+    if existing is not None and list(existing.directions) != wanted:
+        have = [d.name.lower() for d in existing.directions]
+        raise StorageError(
+            f"study {study_name!r} exists with directions {have}, not {list(directions)}: choose another study name"
+        )
+    return optuna.study.create_study(  # not optuna.create_study, which RL Zoo's wrapper replaces
+        storage=storage,
+        study_name=study_name,
+        directions=list(directions),  # type: ignore[arg-type]
+        load_if_exists=True,
+        **kwargs,
+    )
