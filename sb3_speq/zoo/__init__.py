@@ -49,6 +49,7 @@ def register() -> None:
         manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
         manager.objective = _keep_policy_kwargs(manager.objective)  # type: ignore[method-assign]
         manager.hyperparameters_optimization = _distributed_storage(manager.hyperparameters_optimization)  # type: ignore[method-assign]
+        manager.read_hyperparameters = _load_trial(manager.read_hyperparameters)  # type: ignore[method-assign]
         manager._sb3_speq_patched = True  # type: ignore[attr-defined]
 
 
@@ -60,6 +61,44 @@ def _default_config(init: Any) -> Any:
         if config is None and algo in ZOO_ALGOS:
             config = str(hyperparams_path(algo))
         init(self, args, algo, *rest, config=config, **kwargs)
+
+    return wrapper
+
+
+def _load_trial(read: Any) -> Any:
+    """
+    ``--trial-id``: the trial's parameters over the YAML's, ``-params`` over both, as RL Zoo does, but
+    also for trial 0 (RL Zoo tests ``and self.trial_id``) and with the sampled ``dropout_rate`` and
+    early-stopping fields merged into the YAML's ``policy_kwargs`` and ``early_stopping`` (RL Zoo
+    would replace them, losing e.g. ``net_arch``).
+    """
+
+    @functools.wraps(read)
+    def wrapper(self: Any) -> Any:
+        trial_id = self.trial_id
+        if self.algo not in ZOO_ALGOS or not (self.storage and self.study_name) or trial_id is None:
+            return read(self)
+        from collections import OrderedDict
+
+        from sb3_speq.zoo import hyperparams_opt
+
+        self.trial_id = None
+        try:
+            hyperparams, _ = read(self)
+        finally:
+            self.trial_id = trial_id
+        print(f"Loading trial {trial_id} of study {self.study_name!r}")
+        params = self.load_trial(self.storage, self.study_name, trial_id, convert=False)
+        base = hyperparams.get("policy_kwargs")
+        base = eval(base) if isinstance(base, str) else dict(base or {})  # RL Zoo evaluates the YAML's string later too
+        token = hyperparams_opt.BASE_POLICY_KWARGS.set(base)
+        try:
+            converted = hyperparams_opt.convert_speq_params(params, _as_dict(hyperparams.get("early_stopping")))
+        finally:
+            hyperparams_opt.BASE_POLICY_KWARGS.reset(token)
+        custom = self.custom_hyperparams or {}
+        hyperparams.update({k: v for k, v in converted.items() if k not in custom})
+        return hyperparams, OrderedDict(sorted(hyperparams.items()))
 
     return wrapper
 
