@@ -19,10 +19,22 @@ os.makedirs("logs")
 storage = optuna.storages.JournalStorage(optuna.storages.journal.JournalFileBackend("logs/speq-hopper.log"))
 optuna.create_study(study_name="speq-hopper", storage=storage).ask()
 """,
+    # the export recipe reads a finished study's best trial
+    ("zoo.md", 1): """
+import optuna
+from optuna.distributions import FloatDistribution, IntDistribution
+study = optuna.create_study(study_name="speq-hopper", storage="sqlite:///speq-hopper.db", direction="maximize")
+dists = {"stabilization_freq": IntDistribution(1000, 50000, log=True), "dropout_rate": FloatDistribution(1e-4, 0.2, log=True)}
+params = {"stabilization_freq": 5000, "dropout_rate": 0.01}
+study.add_trial(optuna.trial.create_trial(params=params, distributions=dists, value=3000.0))
+""",
 }
 CHECK = {
     ("zoo.md", 0): """
 assert [t.state for t in study.get_trials()] == [optuna.trial.TrialState.FAIL]
+""",
+    ("zoo.md", 1): """
+assert convert_speq_params(study.best_trial.params) == {"stabilization_freq": 5000, "policy_kwargs": {"dropout_rate": 0.01}}
 """,
 }
 
