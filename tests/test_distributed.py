@@ -102,11 +102,17 @@ def test_tune_example_workers_started_at_once_share_the_study(server: dict, tmp_
     assert study.best_trials  # the Pareto front reads back
 
 
-def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, tmp_path: Path) -> None:
-    url = create_database(server, "killed")
-    # trials of several seconds, heartbeats every second: stale after 2 s without one
-    command = [*TUNE, "--steps", "3000", "--trials", "2", "--storage", url, "--study-name", "killed", "--heartbeat", "1",
-               "--plot", "f.png"]  # fmt: skip
+@pytest.mark.parametrize("entry", ["tune_speq", "rl_zoo3"])
+def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, entry: str, tmp_path: Path) -> None:
+    url = create_database(server, f"killed_{entry}")
+    # trials of several seconds, heartbeats every second (SB3_SPEQ_HEARTBEAT_INTERVAL for rl_zoo3): stale after 2 s
+    if entry == "tune_speq":
+        command = [*TUNE, "--steps", "3000", "--trials", "2", "--storage", url, "--study-name", "killed", "--heartbeat", "1",
+                   "--plot", "f.png"]  # fmt: skip
+    else:
+        command = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "2000", "-optimize", "--n-trials", "1",
+                   "--n-evaluations", "1", "--eval-episodes", "1", "--storage", url, "--study-name", "killed", "-f", "logs",
+                   "-params", *TINY]  # fmt: skip
     victim = start(command, tmp_path)
     storage = open_storage(url, heartbeat_interval=None)
     deadline = time.monotonic() + 120
@@ -132,7 +138,7 @@ def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, tmp_path: Pa
     failed_after = (dead.datetime_complete - killed_at).total_seconds()
     retried_after = (retries[0].datetime_start - killed_at).total_seconds()
     print(
-        f"killed trial {dead.number}: FAIL {failed_after:.1f} s after SIGKILL, its retry started {retried_after:.1f} s after"
+        f"{entry}: killed trial {dead.number}: FAIL {failed_after:.1f} s after SIGKILL, its retry started {retried_after:.1f} s after"
     )
     assert failed_after < 60 and retried_after < 60, output[-2000:]
 
