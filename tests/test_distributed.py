@@ -138,7 +138,8 @@ def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, entry: str, 
     failed_after = (dead.datetime_complete - killed_at).total_seconds()
     retried_after = (retries[0].datetime_start - killed_at).total_seconds()
     print(
-        f"{entry}: killed trial {dead.number}: FAIL {failed_after:.1f} s after SIGKILL, its retry started {retried_after:.1f} s after"
+        f"{entry}: killed trial {dead.number}: FAIL {failed_after:.1f} s after SIGKILL, "
+        f"its retry started {retried_after:.1f} s after"
     )
     assert failed_after < 60 and retried_after < 60, output[-2000:]
 
