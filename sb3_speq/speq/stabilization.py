@@ -289,23 +289,19 @@ class FastStabilization:
         draws them (transition, then env), so the fast and the reference path see the same batches
         for the same seed; on GPU they are drawn on the device to keep the loop free of copies.
         """
-        if positions is not None:
-            if self._positions is None or self._positions[0] is not positions:
-                self._positions = (positions, th.as_tensor(positions, device=self.device))
-            if self.device.type == "cpu":
-                batch_inds = positions[np.random.randint(0, len(positions), size=self.batch_size)]
-                env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,)) if self.n_envs > 1 else 0
-                return th.from_numpy(batch_inds * self.n_envs + env_inds)
-            allowed = self._positions[1]
-            picks = allowed[th.randint(0, len(positions), (self.batch_size,), device=self.device)]
-            return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
         if self.device.type == "cpu":
-            batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
+            batch_inds = np.random.randint(0, self.upper_bound if positions is None else len(positions), size=self.batch_size)
+            if positions is not None:
+                batch_inds = positions[batch_inds]
             if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream
                 return th.from_numpy(batch_inds)
-            env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
-            return th.from_numpy(batch_inds * self.n_envs + env_inds)
-        return th.randint(0, self.upper_bound * self.n_envs, (self.batch_size,), device=self.device)
+            return th.from_numpy(batch_inds * self.n_envs + np.random.randint(0, high=self.n_envs, size=(self.batch_size,)))
+        if positions is None:
+            return th.randint(0, self.upper_bound * self.n_envs, (self.batch_size,), device=self.device)
+        if self._positions is None or self._positions[0] is not positions:
+            self._positions = (positions, th.as_tensor(positions, device=self.device))
+        picks = self._positions[1][th.randint(0, len(positions), (self.batch_size,), device=self.device)]
+        return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
 
     def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
         """
