@@ -1,26 +1,7 @@
 """
-Adaptive stabilization: a phase that stops when its held-out TD error stops improving.
-
-The paper fixes N for every phase and names "deciding automatically when and for how long to
-stabilize" as future work; the authors' follow-up code (``CarloRomeo427/ASPEQ``) stops a phase on a
-validation signal. This module does that with a sign-safe improvement test, a deterministic metric
-and an option to restore the best critics:
-
-- **Validation set.** Drawn fresh at the start of each phase, uniformly without replacement from the
-  positions SB3's sampler draws (every env's transition at a drawn position), ``val_fraction`` of
-  the transitions between a floor and a cap. The phase's training batches never contain it; it stays in the buffer,
-  so online training afterwards sees every transition.
-- **Metric.** With dropout off (eval mode) in the online and target critics, and the next actions
-  (for ``"td"``) or the policy's actions (for ``"policy"``) drawn once per phase from the frozen
-  policy, so that two checks differ only because the critics changed:
-  ``"td"`` is the critic loss (:func:`~sb3_speq.speq.losses.critic_loss`) against the soft TD
-  target the phase trains on (n-step with ``n_steps > 1``); ``"policy"`` is the actor loss
-  ``alpha log pi(a|s) - mean_i Q_i(s, a)`` the authors use.
-- **Stopping.** Checked every ``check_freq`` updates: an improvement is
-  ``best - value > min_delta * |best|`` (safe for negative values, unlike ``value < 0.999 best``);
-  the phase stops after ``patience`` updates without one, or at N. The first ``min_steps`` updates
-  are a warm-up: their checks are recorded but none of them can be the best (to stop at, or to be
-  restored), so a phase keeps at least ``min_steps`` updates.
+Adaptive stabilization (not in the paper, which names "deciding automatically when and for how long
+to stabilize" as future work): a phase stops when a held-out validation metric stops improving.
+The validation set, the metric and the stop rule are described in docs/adaptive.md.
 """
 
 from __future__ import annotations
@@ -37,6 +18,7 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 
+from sb3_speq.common.buffers import transitions
 from sb3_speq.speq import losses
 from sb3_speq.speq.checks import check_choice, check_number
 from sb3_speq.speq.losses import NonFiniteLossError
@@ -111,6 +93,10 @@ class EarlyStopping:
         return cls(**value)
 
 
+def _rows(array: np.ndarray | dict[str, np.ndarray], part: slice) -> np.ndarray | dict[str, np.ndarray]:
+    return array[part] if isinstance(array, np.ndarray) else {k: v[part] for k, v in array.items()}
+
+
 @dataclass
 class PhaseValidation:
     """
@@ -167,61 +153,29 @@ class PhaseValidation:
     @th.no_grad()
     def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
         model, n_envs = self.model, buffer.n_envs
-        pos = np.repeat(self.positions, n_envs)
-        env = np.tile(np.arange(n_envs), len(self.positions))
-        vec_normalize = model._vec_normalize_env
-
-        def take(array: np.ndarray | dict[str, np.ndarray], normalize: bool = False) -> np.ndarray | dict[str, np.ndarray]:
-            if isinstance(array, dict):
-                out: np.ndarray | dict[str, np.ndarray] = {k: v[pos, env] for k, v in array.items()}
-            else:
-                out = array[pos, env]
-            return vec_normalize.normalize_obs(out) if normalize and vec_normalize is not None else out  # type: ignore[arg-type]
-
         if getattr(buffer, "n_steps", 1) > 1:  # n-step returns: the targets the phase trains on (SB3's own sampler)
             rng = np.random.get_state()  # its draw of one env per position must not shift the run's stream
-            samples = buffer._get_samples(self.positions, env=vec_normalize)
+            samples = buffer._get_samples(self.positions, env=model._vec_normalize_env)
             np.random.set_state(rng)
             obs_all, next_all = samples.observations.cpu().numpy(), samples.next_observations.cpu().numpy()  # type: ignore[union-attr]
             buffer_actions, rewards = samples.actions.cpu().numpy(), samples.rewards.cpu().numpy()
             discounts = (samples.discounts * (1 - samples.dones)).cpu().numpy()  # type: ignore[operator]
         else:
-            buffer_actions, rewards = buffer.actions[pos, env], buffer.rewards[pos, env].reshape(-1, 1)
-            if vec_normalize is not None:
-                rewards = vec_normalize.normalize_reward(rewards)
-            discounts = model.gamma * (1.0 - buffer.dones[pos, env] * (1.0 - buffer.timeouts[pos, env]))
-            obs_all = take(buffer.observations, True)
-            if buffer.optimize_memory_usage:  # the next observation is the next position's
-                next_all = buffer.observations[(pos + 1) % buffer.buffer_size, env]  # type: ignore[call-overload,index]
-                if vec_normalize is not None:
-                    next_all = vec_normalize.normalize_obs(next_all)
-            else:
-                next_all = take(buffer.next_observations, True)
-        chunks = []
+            pos, env = np.repeat(self.positions, n_envs), np.tile(np.arange(n_envs), len(self.positions))
+            data = transitions(buffer, pos, env, model._vec_normalize_env)
+            obs_all, next_all, buffer_actions, rewards = data["obs"], data["next_obs"], data["actions"], data["rewards"]
+            discounts = model.gamma * (1.0 - data["dones"])
+        chunks, device = [], model.device
         for start in range(0, len(rewards), _CHUNK):
             part = slice(start, start + _CHUNK)
-
-            def cut(array: np.ndarray | dict[str, np.ndarray], part: slice = part) -> th.Tensor | dict[str, th.Tensor]:
-                return obs_as_tensor(array[part] if isinstance(array, np.ndarray) else {k: v[part] for k, v in array.items()},
-                                     model.device)  # fmt: skip
-
-            obs, next_obs = cut(obs_all), cut(next_all)
+            obs, next_obs = (obs_as_tensor(_rows(array, part), device) for array in (obs_all, next_all))
             # drawn once per phase: the actor is frozen, so every check sees the same actions
             next_actions, next_log_prob = model.actor.action_log_prob(next_obs)
             actions, log_prob = model.actor.action_log_prob(obs)
-            chunks.append(
-                {
-                    "obs": obs,
-                    "next_obs": next_obs,
-                    "buffer_actions": th.as_tensor(buffer_actions[part], device=model.device).float(),
-                    "rewards": th.as_tensor(rewards[part], device=model.device).float(),
-                    "discounts": th.as_tensor(discounts[part], device=model.device).float().reshape(-1, 1),
-                    "next_actions": next_actions,
-                    "next_log_prob": next_log_prob.reshape(-1, 1),
-                    "actions": actions,
-                    "log_prob": log_prob.reshape(-1, 1),
-                }
-            )
+            stored = {"buffer_actions": buffer_actions, "rewards": rewards, "discounts": discounts.reshape(-1, 1)}
+            chunks.append({"obs": obs, "next_obs": next_obs, "next_actions": next_actions, "actions": actions,
+                           "next_log_prob": next_log_prob.reshape(-1, 1), "log_prob": log_prob.reshape(-1, 1),
+                           **{key: th.as_tensor(v[part], device=device).float() for key, v in stored.items()}})  # fmt: skip
         return chunks
 
     @th.no_grad()
