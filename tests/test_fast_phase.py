@@ -100,4 +100,4 @@ def test_no_hidden_layer_critic() -> None:
     model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(policy_kwargs={"net_arch": []}))
     model.learn(220)
     assert model.n_stabilization_phases == 2
-    assert model.critic.n_hidden == 0
+    assert len(model.critic.weights) == 1  # no hidden layer

@@ -21,10 +21,7 @@ class NonFiniteLoss(Exception):
 
 
 def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th.Tensor | None:
-    """
-    RedQ's in-target minimisation: a random subset of ``n_target`` of the ``n_critics`` target
-    critics, drawn anew for every update; ``None`` when the minimum is over all of them.
-    """
+    """RedQ's in-target minimisation: a random ``n_target`` of the target critics (``None``: all)."""
     if n_target is None or n_target >= n_critics:
         return None
     return th.randperm(n_critics, device=device)[:n_target]
@@ -32,12 +29,9 @@ def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th
 
 def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     """
-    Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss).
-
-    The one definition of the critics' loss: online updates, the reference phase and the fast phase
-    (eager and compiled) all look it up here when they run, and autograd differentiates it, so
-    changing this function (or assigning another one to ``sb3_speq.speq.losses.critic_loss``)
-    changes every path.
+    Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss). The one
+    definition: every path looks it up here when it runs, so changing it (or assigning another
+    function to ``sb3_speq.speq.losses.critic_loss``) changes them all.
 
     :param current_q: ``(n_critics, batch, 1)`` online Q-values
     :param target_q: ``(batch, 1)`` TD targets (no gradient)
@@ -50,11 +44,8 @@ def squashed_sample(
     mean: th.Tensor, std: th.Tensor, log_density_const: th.Tensor, noise: th.Tensor
 ) -> tuple[th.Tensor, th.Tensor]:
     """
-    ``a = tanh(mean + std * noise)`` and its log-density, as SB3's squashed diagonal Gaussian
-    computes them, from the Gaussian's parameters and the constant part of its log-density
-    ``-sum(log std) - A/2 log(2 pi)``.
-
-    :return: actions ``(batch, A)`` and log-probabilities ``(batch, 1)``
+    ``a = tanh(mean + std * noise)`` and its log-density as SB3's squashed Gaussian computes them;
+    ``log_density_const`` is ``-sum(log std) - A/2 log(2 pi)``. Returns ``(batch, A)`` and ``(batch, 1)``.
     """
     actions = th.tanh(mean + std * noise)
     log_prob = (

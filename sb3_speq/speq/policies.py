@@ -34,21 +34,16 @@ def ensemble_forward(
     activation: Callable[[th.Tensor], th.Tensor] = F.relu,
 ) -> th.Tensor:
     """
-    The critics' forward pass, as a function of their stacked parameters: every hidden layer is
-    ``Linear -> Dropout -> LayerNorm -> activation`` (DroQ), the output layer ``Linear``, all
-    ``n`` critics in one batched matmul per layer.
-
-    This is the one definition of the critic. The module calls it with its parameters and fresh
-    masks; the stabilization phase calls it, eager or compiled, on the same parameters with masks
-    it draws outside the compiled graph.
+    The one definition of the critics' forward pass, as a function of their stacked parameters: each
+    hidden layer ``Linear -> Dropout -> LayerNorm -> activation`` (DroQ), the output layer ``Linear``,
+    all ``n`` critics in one batched matmul per layer. The module and the phase (eager or compiled) call it.
 
     :param h: ``(n, batch, in)`` input of each critic
     :param weights: per layer, ``(n, in, out)``
     :param biases: per layer, ``(n, 1, out)``
     :param ln_weights: per hidden layer, ``(n, 1, out)`` (empty: no LayerNorm)
     :param ln_biases: per hidden layer, ``(n, 1, out)``
-    :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks (0 or
-        ``1 / (1 - p)``), or ``None`` for no dropout
+    :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks, or ``None`` for no dropout
     :param activation: the hidden activation
     :return: ``(n, batch, 1)`` Q-values
     """
@@ -66,17 +61,10 @@ def ensemble_forward(
 
 class DropoutEnsembleCritic(BaseModel):
     """
-    ``n_critics`` Q-networks, each hidden layer ``Linear -> Dropout -> LayerNorm -> activation``
-    (DroQ, Hiraoka et al. 2022; the critics of SPEQ), output layer ``Linear``.
-
-    The networks are stored stacked, one tensor of shape ``(n_critics, ...)`` per layer, and run
-    as one batched matmul. This computes exactly what ``n_critics`` separate networks compute
-    (each has its own weights and its own dropout mask) with a fraction of the kernel launches
-    and optimizer tensors. The forward pass is :func:`ensemble_forward`, which the stabilization
-    phase also calls on the same parameters.
-
-    ``forward`` returns a tuple of ``(batch, 1)`` tensors, one per critic, like SB3's
-    ``ContinuousCritic``, so SB3 code that consumes critics works unchanged.
+    ``n_critics`` dropout + LayerNorm Q-networks (DroQ, Hiraoka et al. 2022; SPEQ's critics), stored
+    stacked (one ``(n_critics, ...)`` tensor per layer, each critic with its own weights and masks)
+    and run by :func:`ensemble_forward`. ``forward`` returns one ``(batch, 1)`` tensor per critic,
+    as SB3's ``ContinuousCritic`` does.
 
     :param observation_space: Observation space
     :param action_space: Action space
@@ -110,20 +98,12 @@ class DropoutEnsembleCritic(BaseModel):
         dropout_method: str = "auto",
     ):
         super().__init__(
-            observation_space,
-            action_space,
-            features_extractor=features_extractor,
-            normalize_images=normalize_images,
+            observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
         )
-        self.share_features_extractor = share_features_extractor
-        self.n_critics = n_critics
-        self.dropout_rate = dropout_rate
-        self.layer_norm = layer_norm
-        self.dropout_method = dropout_method
+        self.share_features_extractor, self.n_critics = share_features_extractor, n_critics
+        self.dropout_rate, self.layer_norm, self.dropout_method = dropout_rate, layer_norm, dropout_method
         self.activation = activation_fn()
-        # draws the dropout masks (randomness, not state: never saved)
-        self._sampler = MaskSampler(dropout_rate, dropout_method)
-
+        self._sampler = MaskSampler(dropout_rate, dropout_method)  # randomness, not state: never saved
         sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -138,15 +118,10 @@ class DropoutEnsembleCritic(BaseModel):
                 self.ln_weights.append(nn.Parameter(th.ones(n_critics, 1, n_out)))
                 self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
 
-    @property
-    def n_hidden(self) -> int:
-        return len(self.weights) - 1
-
     def dropout_masks(self, batch: int, n: int | None = None, sampler: MaskSampler | None = None) -> list[th.Tensor] | None:
         """
         Fresh inverted-dropout masks for one forward pass, one ``(n, batch, width)`` tensor per hidden
-        layer, drawn independently for every critic, unit and sample (``None`` in eval mode or
-        without dropout).
+        layer (``None`` in eval mode or without dropout).
 
         :param batch: batch size
         :param n: critics the masks are for (default ``n_critics``)
@@ -164,8 +139,7 @@ class DropoutEnsembleCritic(BaseModel):
 
     def q_values(self, qvalue_input: th.Tensor) -> th.Tensor:
         """
-        All Q-values from already extracted ``[features, actions]``, with fresh dropout masks in
-        training mode.
+        All Q-values from extracted ``[features, actions]``, with fresh dropout masks in training mode.
 
         :param qvalue_input: ``(batch, features_dim + action_dim)``, or
             ``(n_critics, batch, ...)`` to give each critic its own input
@@ -190,21 +164,16 @@ class DropoutEnsembleCritic(BaseModel):
 
 class SPEQPolicy(SACPolicy):
     """
-    Policy class for SPEQ: SAC's tanh-Gaussian actor and an ensemble of dropout critics.
+    Policy class for SPEQ: SAC's tanh-Gaussian actor and an ensemble of dropout critics. Takes every
+    parameter of SB3's ``SACPolicy`` (Adam and AdamW are made ``fused`` unless ``optimizer_kwargs``
+    says otherwise) plus:
 
-    Takes every parameter of SB3's ``SACPolicy`` plus:
-
-    :param dropout_rate: dropout probability in every hidden layer of every critic (DroQ's and
-        SPEQ's regulariser; 0 turns dropout off)
+    :param dropout_rate: dropout probability in every hidden layer of every critic (0: no dropout)
     :param layer_norm: LayerNorm after dropout in every critic hidden layer
-    :param target_dropout: keep dropout active in the target critics when computing TD targets,
-        as the authors' SPEQ code and DroQ do. SB3 would put the target in eval mode, which
-        silently disables it; ``False`` gives that behaviour.
-    :param dropout_method: how dropout masks are sampled: ``"auto"``, ``"sparse"`` or ``"torch"``
-        (same distribution, different speed; see :mod:`sb3_speq.common.dropout`)
-
-    With ``torch.optim.Adam``/``AdamW`` and no ``fused``/``foreach`` in ``optimizer_kwargs``, the
-    optimizers are created with ``fused=True``.
+    :param target_dropout: keep dropout on in the target critics, as the authors' code and DroQ do
+        (``False``: SB3's eval-mode target)
+    :param dropout_method: how masks are sampled: ``"auto"``, ``"sparse"`` or ``"torch"`` (same
+        distribution, different speed; see :mod:`sb3_speq.common.dropout`)
     """
 
     critic: DropoutEnsembleCritic  # type: ignore[assignment]
@@ -234,9 +203,7 @@ class SPEQPolicy(SACPolicy):
         kwargs["optimizer_kwargs"] = optimizer_kwargs = dict(kwargs.get("optimizer_kwargs") or {})
         optimizer_class = kwargs.get("optimizer_class", th.optim.Adam)
         if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & optimizer_kwargs.keys():
-            # Same update rule in one kernel per step; measured 3x faster than the per-tensor loop
-            # torch uses by default on CPU (docs/performance.md)
-            optimizer_kwargs["fused"] = True
+            optimizer_kwargs["fused"] = True  # the same update in one kernel (docs/performance.md)
         super().__init__(*args, **kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
@@ -246,41 +213,25 @@ class SPEQPolicy(SACPolicy):
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> DropoutEnsembleCritic:  # type: ignore[override]
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
-        critic_kwargs.update(
-            dropout_rate=self.dropout_rate,
-            layer_norm=self.layer_norm,
-            dropout_method=self.dropout_method,
-        )
+        critic_kwargs.update(dropout_rate=self.dropout_rate, layer_norm=self.layer_norm, dropout_method=self.dropout_method)
         return DropoutEnsembleCritic(**critic_kwargs).to(self.device)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(
-            dropout_rate=self.dropout_rate,
-            layer_norm=self.layer_norm,
-            target_dropout=self.target_dropout,
-            dropout_method=self.dropout_method,
-        )
-        return data
+        names = ("dropout_rate", "layer_norm", "target_dropout", "dropout_method")
+        return {**data, **{name: getattr(self, name) for name in names}}
 
 
 MlpPolicy = SPEQPolicy
 
 
 class CnnPolicy(SPEQPolicy):
-    """
-    SPEQ policy for image observations: :class:`SPEQPolicy` with SB3's ``NatureCNN`` as the default
-    features extractor (phases then use the reference update: the critics' extractor has
-    parameters). Same parameters as :class:`SPEQPolicy`.
-    """
+    """:class:`SPEQPolicy` for images: ``NatureCNN`` by default (phases then take the reference path)."""
 
     default_features_extractor = NatureCNN
 
 
 class MultiInputPolicy(SPEQPolicy):
-    """
-    SPEQ policy for ``Dict`` observation spaces: :class:`SPEQPolicy` with SB3's
-    ``CombinedExtractor`` as the default features extractor. Same parameters as :class:`SPEQPolicy`.
-    """
+    """:class:`SPEQPolicy` for ``Dict`` observation spaces: ``CombinedExtractor`` by default."""
 
     default_features_extractor = CombinedExtractor

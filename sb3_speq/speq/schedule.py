@@ -13,11 +13,9 @@ if TYPE_CHECKING:
 
 def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: int = 1) -> int:
     """
-    The phases the schedule owes after ``num_timesteps`` env steps: one per multiple ``k F`` of
-    ``freq`` (the paper's F) with ``learning_starts <= k F <= num_timesteps``.
-
-    The schedule is this function of what is saved with the model, so a model saved at any moment,
-    by any callback, resumes to the phases of the uninterrupted run.
+    The phases owed after ``num_timesteps`` env steps: one per multiple ``k F`` of ``freq`` with
+    ``learning_starts <= k F <= num_timesteps``. A function of what is saved with the model, so a
+    model saved at any moment resumes to the phases of the uninterrupted run.
 
     :param num_timesteps: env steps so far (summed over envs)
     :param freq: F (0: no phases)
@@ -31,11 +29,7 @@ def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: i
 
 
 def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
-    """
-    Every callback in SB3's callback tree: ``CallbackList`` members, the child of an
-    ``EventCallback`` (``EveryNTimesteps``, ``EvalCallback(callback_after_eval=...)``) and
-    ``EvalCallback``'s ``callback_on_new_best``, depth first.
-    """
+    """Every callback of the tree, depth first (``CallbackList``, ``EventCallback`` children, ``callback_on_new_best``)."""
     if callback is None:
         return
     yield callback
@@ -49,15 +43,11 @@ def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
 
 class StabilizationCallback(BaseCallback):
     """
-    Hears about each stabilization phase that ``learn()`` runs; subclass it and override
-    :meth:`on_phase_end` to evaluate, log or checkpoint the model as each phase left it.
-
-    The schedule itself belongs to the model (:func:`phases_due`): a phase runs each time
-    ``num_timesteps`` crosses a multiple ``k F`` of ``model.stabilization_freq`` with
-    ``k F >= learning_starts``, after that step's transition is stored and before its online update
-    (the order of the authors' code: store, stabilize, update). Pass instances anywhere in the
-    callback tree (alone, in a ``CallbackList``, inside an ``EventCallback``); each one gets
-    :meth:`on_phase_end` once per phase, and none of them changes when phases run.
+    Hears about each stabilization phase that ``learn()`` runs: override :meth:`on_phase_end` to
+    evaluate, log or checkpoint the model as each phase left it. The model runs the schedule
+    (:func:`phases_due`; after a step's transition is stored, before its online update, as the
+    authors' code does); a listener anywhere in the callback tree gets each phase once and changes
+    nothing about when phases run.
 
     :param progress_bar: show a progress bar for the updates of each phase (``learn(progress_bar=True)``
         shows them too)

@@ -16,7 +16,14 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import (
+    GymEnv,
+    MaybeCallback,
+    ReplayBufferSamples,
+    Schedule,
+    TrainFreq,
+    TrainFrequencyUnit,
+)
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -71,22 +78,17 @@ def check_settings(values: dict[str, Any]) -> None:
 
 class SPEQ(SAC):
     """
-    Offline Stabilization Phases for Efficient Q-Learning (SPEQ).
-
-    SAC at an update-to-data ratio of 1 with dropout + LayerNorm critics (as in DroQ) and, every
-    ``stabilization_freq`` env steps (F), an offline stabilization phase of ``stabilization_steps``
-    (N) critic-only updates on the fixed replay buffer.
+    Offline Stabilization Phases for Efficient Q-Learning (SPEQ): SAC at an update-to-data ratio of 1
+    with dropout + LayerNorm critics (as in DroQ) and, every ``stabilization_freq`` env steps (F), an
+    offline stabilization phase of ``stabilization_steps`` (N) critic-only updates on the fixed
+    replay buffer.
 
     Paper: Romeo, Macaluso, Sestini, Bagdanov, "SPEQ: Offline Stabilization Phases for Efficient
     Q-Learning in High Update-To-Data Ratio Reinforcement Learning", RLC 2025.
     Reference implementation: https://github.com/CarloRomeo427/SPEQ
 
-    Parameters not listed here are SB3 SAC's and mean the same thing. The defaults are the paper's
-    settings shared by every environment (``learning_starts=5000`` random steps, F = 10,000,
-    N = 75,000, SAC's learning rate, batch size, gamma and tau). Per-environment settings (the MBPO
-    target entropy, the critics' dropout rate) live where SB3 keeps them, in the RL Zoo file
-    ``hyperparams/speq.yml`` and in :mod:`sb3_speq.presets`; the class defaults are SB3's target
-    entropy (``-dim(A)``) and a dropout rate of 0.01.
+    The defaults are the paper's settings shared by every environment; the per-environment ones
+    (target entropy, dropout rate) are in ``hyperparams/speq.yml`` and :mod:`sb3_speq.presets`.
 
     :param policy: The policy model to use (``MlpPolicy``, ``CnnPolicy``, ``MultiInputPolicy``)
     :param env: The environment to learn from (if registered in Gym, can be str)
@@ -99,58 +101,38 @@ class SPEQ(SAC):
     :param train_freq: update the model every ``train_freq`` steps
     :param gradient_steps: critic updates per rollout online (the UTD ratio; 1 for SPEQ)
     :param action_noise: the action noise type (None by default)
-    :param replay_buffer_class: replay buffer class (phases use the fast path for SB3's
-        ``ReplayBuffer`` and ``DictReplayBuffer``, the reference path for others)
+    :param replay_buffer_class: replay buffer class (phases not on SB3's ``ReplayBuffer`` or
+        ``DictReplayBuffer`` use the reference path)
     :param replay_buffer_kwargs: keyword arguments for the replay buffer
-    :param optimize_memory_usage: memory-efficient replay buffer variant (phases then use the
-        reference path)
-    :param n_steps: n-step returns (phases then use the reference path)
+    :param optimize_memory_usage: memory-efficient replay buffer variant (phases: reference path)
+    :param n_steps: n-step returns (phases: reference path)
     :param ent_coef: entropy coefficient, ``"auto"`` to learn it
-    :param target_update_interval: online target update interval, in gradient steps (phases update
-        the targets after every update, as the authors' code does)
+    :param target_update_interval: online target update interval (phases update the targets every update)
     :param target_entropy: target entropy when learning ``ent_coef``
     :param use_sde: whether to use gSDE instead of action noise exploration
     :param sde_sample_freq: sample a new gSDE noise matrix every n steps
     :param use_sde_at_warmup: whether to use gSDE instead of uniform sampling during warm up
     :param stabilization_freq: the paper's F: a phase runs each time ``num_timesteps`` crosses a
-        multiple of it (0 disables phases, which leaves SAC with dropout critics, i.e. DroQ's
-        architecture at UTD ``gradient_steps``)
+        multiple of it (0: no phases, i.e. DroQ's architecture at UTD ``gradient_steps``)
     :param stabilization_steps: the paper's N: critic updates per phase
-    :param stabilization_impl: how a phase runs its updates: ``"fast"`` (default: the buffer frozen
-        into one device tensor, the frozen actor's Gaussian precomputed) or ``"reference"`` (SB3's
-        ``replay_buffer.sample`` and the online critic update, kept to test the fast one against).
-        Both compute the same update from the same forward pass and loss; online training is the
-        same for both
-    :param stabilization_compile: compute the phase's loss (and, through autograd, its gradient)
-        with ``torch.compile`` (same computation, fused loops; CUDA graphs on GPU; see
-        docs/performance.md): ``True``,
-        ``False``, or ``"auto"`` (default): on CPU for phases of at least 10,000 updates, where the
-        few seconds of compilation (once per process) pay for themselves. Falls back to the eager
-        update, with a warning, when compilation fails (e.g. no C++ compiler)
-    :param stabilization_updates: what a phase updates: ``"critic"`` (the paper), or the
-        supplementary ablations ``"critic_actor"`` (the policy and alpha too) and ``"actor"`` (only
-        the policy and alpha); the ablations use the reference update
-    :param policy_delay: update the actor and entropy coefficient once every ``policy_delay``
-        online critic updates (DroQ's policy delay; 1 for SPEQ)
-    :param sample_reuse: SMR's M: each sampled online batch is used for this many consecutive
-        critic (and actor, alpha, target) updates (1: no reuse)
-    :param actor_q_reduction: how the actor loss combines the critics: ``"mean"`` (the authors'
-        and DroQ's code) or ``"min"`` (SB3 SAC)
-    :param n_target_critics: RedQ-style in-target minimisation over a random subset of this many
-        target critics, resampled every update (``None``: all critics, as in SAC and SPEQ)
-    :param early_stopping: adaptive stabilization (not in the paper; ``None``, the default, runs N
-        updates per phase as the paper does): an :class:`~sb3_speq.speq.early_stopping.EarlyStopping`
-        or a dict of its fields, e.g. ``dict(patience=10_000)``: stop a phase once its held-out
-        validation metric has not improved for ``patience`` updates; N stays the maximum. See
-        docs/adaptive.md
-    :param exploration: how actions are chosen after ``learning_starts``: ``"sample"`` (SAC's
-        sampling from the policy, the paper) or ``"mean"`` (the deterministic mean plus
-        ``action_noise``, clipped; the SMR reference code's exploration with
-        ``NormalActionNoise(0, 0.1)``)
+    :param stabilization_impl: ``"fast"`` (the buffer frozen into one tensor) or ``"reference"``
+        (SB3's sampler and the online critic update): the same update, see docs/performance.md
+    :param stabilization_compile: run the phase's loss through ``torch.compile`` (``True``, ``False``
+        or ``"auto"``: on CPU for phases of at least 10,000 updates; eager, with a warning, if it fails)
+    :param stabilization_updates: what a phase updates: ``"critic"`` (the paper), or the ablations
+        ``"critic_actor"`` and ``"actor"``
+    :param policy_delay: update the actor and alpha once every ``policy_delay`` online critic updates
+    :param sample_reuse: SMR's M: each sampled online batch is used for this many updates
+    :param actor_q_reduction: the actor loss's reduction over critics: ``"mean"`` (the authors') or ``"min"`` (SB3)
+    :param n_target_critics: RedQ's in-target minimisation over a random subset of this many target
+        critics (``None``: all)
+    :param exploration: ``"sample"`` (SAC, the paper) or ``"mean"`` (the deterministic action plus
+        ``action_noise``, clipped: SMR's exploration)
+    :param early_stopping: adaptive phases (not in the paper; ``None`` runs N updates per phase): an
+        :class:`~sb3_speq.speq.early_stopping.EarlyStopping` or a dict of its fields; see docs/adaptive.md
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
-    :param policy_kwargs: additional arguments for the policy, e.g. ``dropout_rate``,
-        ``layer_norm``, ``target_dropout`` (see :class:`SPEQPolicy`)
+    :param policy_kwargs: additional arguments for the policy (see :class:`SPEQPolicy`)
     :param verbose: 0 no output, 1 info (one line per phase), 2 debug
     :param seed: seed for the pseudo random generators
     :param device: device (cpu, cuda, ...) on which the code should be run
@@ -224,15 +206,11 @@ class SPEQ(SAC):
         self.stabilization_updates, self.policy_delay, self.sample_reuse = stabilization_updates, policy_delay, sample_reuse
         self.actor_q_reduction, self.n_target_critics = actor_q_reduction, n_target_critics
         self.exploration, self.early_stopping = exploration, EarlyStopping.parse(early_stopping)
-        # The schedule's state, saved with the model: phases the schedule ran in this run, and the
-        # (F, learning_starts, N) it ran them for
-        self.n_scheduled_phases = 0
+        # saved with the model: the phases the schedule ran in this run and the (F, learning_starts, N)
+        # it ran them for, and the accounting (the paper's Table 1 counts each network update once)
         self._schedule_key = (self.stabilization_freq, learning_starts, self.stabilization_steps)
-        # Accounting, saved with the model (the paper's Table 1 counts each network update once)
-        self.n_stabilization_phases = 0
-        self.critic_updates_online = 0
-        self.critic_updates_stabilization = 0
-        self.actor_updates = 0
+        self.n_scheduled_phases = self.n_stabilization_phases = self.actor_updates = 0
+        self.critic_updates_online = self.critic_updates_stabilization = 0
         super().__init__(
             policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
             batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
@@ -248,19 +226,14 @@ class SPEQ(SAC):
 
     def _check_schedule(self, env: VecEnv) -> None:
         """F must not be crossed twice by one rollout, or phases would be skipped."""
-        if self.stabilization_freq == 0:
-            return
         freq = self.train_freq
-        steps = freq if isinstance(freq, int) else freq[0] if isinstance(freq, tuple) else freq.frequency
-        unit = "step" if isinstance(freq, int) else freq[1] if isinstance(freq, tuple) else freq.unit
-        unit = unit.value if isinstance(unit, TrainFrequencyUnit) else unit  # a TrainFreq once set up
-        if unit == TrainFrequencyUnit.STEP.value and self.stabilization_freq < int(steps) * env.num_envs:
+        assert isinstance(freq, TrainFreq)  # once the model is set up
+        per_rollout = freq.frequency * env.num_envs if freq.unit == TrainFrequencyUnit.STEP else 0
+        if self.stabilization_freq and self.stabilization_freq < per_rollout:
             raise ValueError(
-                f"stabilization_freq must be >= train_freq steps x n_envs ({int(steps)} x {env.num_envs}), "
+                f"stabilization_freq must be >= train_freq steps x n_envs ({freq.frequency} x {env.num_envs}), "
                 f"got {self.stabilization_freq}"
             )
-
-    # ----------------------------------------------------------------------------------- accounting
 
     @property
     def critic_updates(self) -> int:
@@ -289,8 +262,6 @@ class SPEQ(SAC):
         self.logger.record("speq/critic_updates_online", self.critic_updates_online)
         self.logger.record("speq/critic_updates_stabilization", self.critic_updates_stabilization)
         self.logger.record("speq/actor_updates", self.actor_updates)
-
-    # ------------------------------------------------------------------------------ online training
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """
@@ -343,14 +314,10 @@ class SPEQ(SAC):
         ent_coef = self.current_ent_coef()
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
-
-        def target(next_q: th.Tensor) -> th.Tensor:
+            next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
             subset = target_subset(next_q.shape[0], self.n_target_critics, next_q.device)
             discount = (1 - replay_data.dones) * discounts
-            return td_target(replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), ent_coef, subset)
-
-        with th.no_grad():
-            target_q = target(th.stack(self.critic_target(replay_data.next_observations, next_actions)))
+            target_q = td_target(replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), ent_coef, subset)
         loss = losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
         value = loss.item()
         if check_finite and not np.isfinite(value):
@@ -386,8 +353,6 @@ class SPEQ(SAC):
         self.actor.optimizer.step()
         self.actor_updates += 1
 
-    # ------------------------------------------------------------------------ stabilization phase
-
     def stabilize(self, n_updates: int, progress_bar: bool = False) -> dict[str, float]:
         """
         Run one offline stabilization phase: ``n_updates`` critic-only updates on the replay buffer
@@ -398,15 +363,12 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: the phase's statistics: ``updates`` (made: fewer than ``n_updates`` when the phase
-            stopped early), ``seconds``, ``critic_loss_start`` and ``critic_loss_end`` (mean loss over
-            the first and the last block of updates: 500, or ``early_stopping.check_freq`` if smaller),
-            ``compiled`` (1.0 when the update ran compiled, see ``stabilization_compile``),
-            ``q_bias_before`` and ``q_bias_after`` (the critics' mean estimate minus the discounted
-            Monte-Carlo return on the buffer's last 10 episodes, :func:`sb3_speq.common.diagnostics.q_bias`),
-            the same divided by ``|mc_return|`` (``normalized_q_bias_*``), and ``mc_return``; with
-            ``early_stopping`` also ``val_first``, ``val_best``, ``val_last``, ``val_best_step``,
-            ``val_checks``, ``stopped_early`` and ``val_seconds`` (the part of ``seconds`` spent validating)
+        :return: the phase's statistics: ``updates`` (fewer than ``n_updates`` when it stopped early),
+            ``seconds``, ``critic_loss_start`` / ``critic_loss_end`` (mean loss of the first and last block
+            of updates), ``compiled``, ``q_bias_before`` / ``q_bias_after`` and their ``normalized_``
+            forms (:func:`sb3_speq.common.diagnostics.q_bias`), ``mc_return``; with ``early_stopping``
+            also ``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``,
+            ``stopped_early`` and ``val_seconds``
         """
         check_number("n_updates", n_updates, 0, integer=True)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
@@ -421,8 +383,6 @@ class SPEQ(SAC):
         stats = Phase(self, n_updates, progress_bar).run()
         record_phase(self, stats, n_updates)
         return stats
-
-    # -------------------------------------------------------------------------------------- schedule
 
     @property
     def pending_stabilization_phases(self) -> int:
@@ -448,8 +408,6 @@ class SPEQ(SAC):
             self.n_scheduled_phases += 1
             for listener in self._phase_listeners:
                 listener.on_phase_end(stats)
-
-    # ------------------------------------------------------------------------------------ learning
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         callback = super()._init_callback(callback, progress_bar)

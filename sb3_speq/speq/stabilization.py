@@ -39,6 +39,7 @@ _CHUNK = 65_536
 COMPILE_MIN_UPDATES = 10_000
 #: updates per block: the phase reads its losses (and checks them on GPU) once per block
 BLOCK = 500
+Params = Sequence[th.Tensor]
 #: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
 _COMPILED: dict[str, Callable[..., th.Tensor]] = {}
 _COMPILE_FAILED: list[str] = []
@@ -129,11 +130,11 @@ def phase_loss(
     return losses.critic_loss(ensemble_forward(online_input, *_layers(params, n_layers), masks=masks), target_q)
 
 
-def _layers(params: Sequence[th.Tensor], n_layers: int) -> tuple[Sequence[th.Tensor], ...]:
+def _layers(params: Params, n_layers: int) -> tuple[Params, Params, Params, Params]:
     """Weights, biases, LayerNorm weights and LayerNorm biases from the flat parameter list."""
-    n_ln = (len(params) - 2 * n_layers) // 2
-    ends = (n_layers, 2 * n_layers, 2 * n_layers + n_ln, len(params))
-    return tuple(params[start:end] for start, end in zip((0, *ends[:-1]), ends))
+    a, b = n_layers, 2 * n_layers
+    c = b + (len(params) - b) // 2
+    return params[:a], params[a:b], params[b:c], params[c:]
 
 
 def compiled_phase_loss(device: th.device) -> Callable[..., th.Tensor] | None:
