@@ -38,23 +38,18 @@ _CHUNK = 8_192
 @dataclass(frozen=True)
 class EarlyStopping:
     """
-    Adaptive stabilization (not in the paper): stop a phase once its held-out validation metric
-    has not improved for ``patience`` updates; the paper's N (``stabilization_steps``) stays the
-    maximum. Pass it, or a dict of its fields, as ``SPEQ(..., early_stopping=...)``.
+    Adaptive stabilization (not in the paper): stop a phase once its held-out validation metric has
+    not improved for ``patience`` updates; N stays the maximum. ``SPEQ(..., early_stopping=...)``
+    takes it or a dict of its fields.
 
     :param patience: stop after this many updates without improvement
     :param check_freq: updates between two checks of the validation metric
-    :param min_steps: a warm-up of this many updates at the start of each phase: no early stop
-        before it ends, and no check within it counts as the best (so restoring the best critics
-        keeps at least these updates)
+    :param min_steps: a warm-up: no stop within it, and no check within it can be the best
     :param min_delta: the relative improvement that counts: ``best - value > min_delta * |best|``
-    :param metric: ``"td"`` (the online critics' TD error on the validation set against the
-        phase's own target, n-step included) or ``"policy"`` (the validation policy loss, as the
-        authors' code)
-    :param val_fraction: share of the buffer's transitions held out as the phase's validation set
-        (at least 1,280 and at most 20,000 transitions, at most half the buffer)
+    :param metric: ``"td"`` (the critics' TD error against the phase's own target) or ``"policy"``
+        (the policy loss, as the authors' code), on the validation set
+    :param val_fraction: share of the buffer held out (1,280 to 20,000 transitions, at most half)
     :param restore_best: restore the critics and targets of the best check when a phase ends
-        (early or at N)
     """
 
     patience: int
@@ -76,11 +71,7 @@ class EarlyStopping:
 
     @classmethod
     def parse(cls, value: EarlyStopping | dict[str, Any] | None) -> EarlyStopping | None:
-        """
-        The settings from what a user passes: ``None`` (phases of exactly N updates, the paper), an
-        :class:`EarlyStopping`, or a dict of its fields (from YAML, RL Zoo's ``-params`` or a
-        ``reproduce.py --set``).
-        """
+        """The settings from ``None`` (the paper's fixed N), an :class:`EarlyStopping` or a dict of its fields."""
         if value is None or isinstance(value, cls):
             return value
         if not isinstance(value, dict):
@@ -100,8 +91,7 @@ def _rows(array: np.ndarray | dict[str, np.ndarray], part: slice) -> np.ndarray 
 @dataclass
 class PhaseValidation:
     """
-    One phase's validation: the held-out positions, what the metric needs of them (drawn once),
-    and the curve so far.
+    One phase's validation: the held-out positions, what the metric needs of them, the curve so far.
 
     :param model: the SPEQ model at the start of the phase
     :param settings: the early-stopping settings
@@ -207,11 +197,7 @@ class PhaseValidation:
         return total / count
 
     def check(self, step: int) -> bool:
-        """
-        Record the metric after ``step`` updates; return whether the phase should stop.
-
-        :param step: updates made so far in the phase
-        """
+        """Record the metric after ``step`` updates of the phase; return whether the phase should stop."""
         with self._timed():
             value = self.metric()
         if not math.isfinite(value):
@@ -222,9 +208,7 @@ class PhaseValidation:
             )
         self.curve.append((step, value))
         s = self.settings
-        # a warm-up: before min_steps the curve is recorded, but no check can become the best (so
-        # restore_best cannot undo the updates min_steps asked for) and none can stop the phase
-        eligible = step >= s.min_steps
+        eligible = step >= s.min_steps  # within the warm-up no check can be the best (to restore) or stop the phase
         if eligible and (not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best)):
             self.best, self.best_step = value, step
             if s.restore_best:
@@ -248,10 +232,7 @@ class PhaseValidation:
         self._best_state = None
 
     def summary(self) -> dict[str, float]:
-        """
-        ``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``
-        and ``val_seconds``.
-        """
+        """``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``, ``val_seconds``."""
         values = [v for _, v in self.curve]
         nan = math.nan
         return {
