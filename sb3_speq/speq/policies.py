@@ -118,14 +118,10 @@ class DropoutEnsembleCritic(BaseModel):
                 self.ln_weights.append(nn.Parameter(th.ones(n_critics, 1, n_out)))
                 self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
 
-    def dropout_masks(self, batch: int, n: int | None = None, sampler: MaskSampler | None = None) -> list[th.Tensor] | None:
+    def dropout_masks(self, batch: int, sampler: MaskSampler | None = None) -> list[th.Tensor] | None:
         """
-        Fresh inverted-dropout masks for one forward pass, one ``(n, batch, width)`` tensor per hidden
-        layer (``None`` in eval mode or without dropout).
-
-        :param batch: batch size
-        :param n: critics the masks are for (default ``n_critics``)
-        :param sampler: where to draw them from (default: the module's own, a fresh mask per draw)
+        Fresh inverted-dropout masks for one forward pass, one ``(n_critics, batch, width)`` tensor per
+        hidden layer (``None`` in eval mode or without dropout), from ``sampler`` or the module's own.
         """
         if not self.training or self.dropout_rate == 0.0:
             return None
@@ -133,26 +129,18 @@ class DropoutEnsembleCritic(BaseModel):
             if (self._sampler.p, self._sampler.method) != (self.dropout_rate, self.dropout_method):
                 self._sampler = MaskSampler(self.dropout_rate, self.dropout_method)
             sampler = self._sampler
-        n = self.n_critics if n is None else n
         weight = self.weights[0]
-        return [sampler.draw((n, batch, w.shape[-1]), weight.device, weight.dtype) for w in self.weights[:-1]]
+        return [sampler.draw((self.n_critics, batch, w.shape[-1]), weight.device, weight.dtype) for w in self.weights[:-1]]
 
     def q_values(self, qvalue_input: th.Tensor) -> th.Tensor:
-        """
-        All Q-values from extracted ``[features, actions]``, with fresh dropout masks in training mode.
-
-        :param qvalue_input: ``(batch, features_dim + action_dim)``, or
-            ``(n_critics, batch, ...)`` to give each critic its own input
-        :return: ``(n_critics, batch, 1)``
-        """
-        h = qvalue_input if qvalue_input.dim() == 3 else qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
+        """``(n_critics, batch, 1)`` Q-values of ``(batch, features + actions)`` inputs, with fresh masks in training mode."""
+        h = qvalue_input.unsqueeze(0).expand(self.n_critics, -1, -1)
         masks = self.dropout_masks(h.shape[1])
         params = (list(self.weights), list(self.biases), list(self.ln_weights), list(self.ln_biases))
         return ensemble_forward(h, *params, masks=masks, activation=self.activation)
 
     def forward(self, obs: th.Tensor, actions: th.Tensor) -> tuple[th.Tensor, ...]:
-        # Learn the features extractor using the policy loss only
-        # when the features_extractor is shared with the actor
+        # a features extractor shared with the actor learns from the policy loss only (as SB3)
         with th.set_grad_enabled(not self.share_features_extractor):
             features = self.extract_features(obs, self.features_extractor)
         return tuple(self.q_values(th.cat([features, actions], dim=1)).unbind(0))

@@ -37,24 +37,18 @@ from sb3_speq.speq.stabilization import Phase, record_phase
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
-#: SPEQ's integer arguments and their minimum, and its arguments with a fixed set of values: checked
-#: by ``SPEQ()`` and again by ``SPEQ.load()`` after its overrides
+#: the integer arguments and their minimum, and the arguments with a fixed set of values
 INTEGERS = {"stabilization_freq": 0, "stabilization_steps": 0, "policy_delay": 1, "sample_reuse": 1, "batch_size": 1,
             "learning_starts": 0}  # fmt: skip
 CHOICES: dict[str, tuple[Any, ...]] = {
-    "stabilization_impl": ("fast", "reference"),
-    "stabilization_compile": (True, False, "auto"),
-    "stabilization_updates": ("critic", "critic_actor", "actor"),
-    "actor_q_reduction": ("mean", "min"),
+    "stabilization_impl": ("fast", "reference"), "stabilization_compile": (True, False, "auto"),
+    "stabilization_updates": ("critic", "critic_actor", "actor"), "actor_q_reduction": ("mean", "min"),
     "exploration": ("sample", "mean"),
-}
+}  # fmt: skip
 
 
 def check_settings(values: dict[str, Any]) -> None:
-    """
-    Check SPEQ's settings (the constructor's arguments, or a loaded model's attributes); raise
-    ``ValueError`` naming the first bad one and its value.
-    """
+    """Check the constructor's arguments, or a loaded model's attributes: ``ValueError`` names the first bad one."""
     for name, low in INTEGERS.items():
         check_number(name, values[name], low, integer=True)
     for name, choices in CHOICES.items():
@@ -101,8 +95,7 @@ class SPEQ(SAC):
     :param train_freq: update the model every ``train_freq`` steps
     :param gradient_steps: critic updates per rollout online (the UTD ratio; 1 for SPEQ)
     :param action_noise: the action noise type (None by default)
-    :param replay_buffer_class: replay buffer class (phases not on SB3's ``ReplayBuffer`` or
-        ``DictReplayBuffer`` use the reference path)
+    :param replay_buffer_class: replay buffer class (phases take the reference path for other classes than SB3's)
     :param replay_buffer_kwargs: keyword arguments for the replay buffer
     :param optimize_memory_usage: memory-efficient replay buffer variant (phases: reference path)
     :param n_steps: n-step returns (phases: reference path)
@@ -112,24 +105,17 @@ class SPEQ(SAC):
     :param use_sde: whether to use gSDE instead of action noise exploration
     :param sde_sample_freq: sample a new gSDE noise matrix every n steps
     :param use_sde_at_warmup: whether to use gSDE instead of uniform sampling during warm up
-    :param stabilization_freq: the paper's F: a phase runs each time ``num_timesteps`` crosses a
-        multiple of it (0: no phases, i.e. DroQ's architecture at UTD ``gradient_steps``)
+    :param stabilization_freq: the paper's F: a phase each time ``num_timesteps`` crosses a multiple of it (0: none)
     :param stabilization_steps: the paper's N: critic updates per phase
-    :param stabilization_impl: ``"fast"`` (the buffer frozen into one tensor) or ``"reference"``
-        (SB3's sampler and the online critic update): the same update, see docs/performance.md
-    :param stabilization_compile: run the phase's loss through ``torch.compile`` (``True``, ``False``
-        or ``"auto"``: on CPU for phases of at least 10,000 updates; eager, with a warning, if it fails)
-    :param stabilization_updates: what a phase updates: ``"critic"`` (the paper), or the ablations
-        ``"critic_actor"`` and ``"actor"``
+    :param stabilization_impl: ``"fast"`` (a frozen buffer) or ``"reference"`` (SB3's sampler): the same update
+    :param stabilization_compile: ``torch.compile`` the phase's loss: ``True``, ``False``, ``"auto"`` (CPU, N >= 10,000)
+    :param stabilization_updates: ``"critic"`` (the paper), or the ablations ``"critic_actor"`` and ``"actor"``
     :param policy_delay: update the actor and alpha once every ``policy_delay`` online critic updates
     :param sample_reuse: SMR's M: each sampled online batch is used for this many updates
     :param actor_q_reduction: the actor loss's reduction over critics: ``"mean"`` (the authors') or ``"min"`` (SB3)
-    :param n_target_critics: RedQ's in-target minimisation over a random subset of this many target
-        critics (``None``: all)
-    :param exploration: ``"sample"`` (SAC, the paper) or ``"mean"`` (the deterministic action plus
-        ``action_noise``, clipped: SMR's exploration)
-    :param early_stopping: adaptive phases (not in the paper; ``None`` runs N updates per phase): an
-        :class:`~sb3_speq.speq.early_stopping.EarlyStopping` or a dict of its fields; see docs/adaptive.md
+    :param n_target_critics: RedQ's target minimum over a random subset of this many critics (``None``: all)
+    :param exploration: ``"sample"`` (SAC, the paper) or ``"mean"`` (the mean action plus ``action_noise``: SMR)
+    :param early_stopping: adaptive phases (not in the paper): an :class:`~sb3_speq.speq.early_stopping.EarlyStopping`
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy (see :class:`SPEQPolicy`)
@@ -243,9 +229,8 @@ class SPEQ(SAC):
     @property
     def total_gradient_steps(self) -> int:
         """
-        Gradient steps counted as the paper's Table 1 counts them: each update of each network
-        once (``n_critics`` per critic update, one per actor update; the entropy coefficient is not
-        a network). SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M.
+        Gradient steps as the paper's Table 1 counts them: ``n_critics`` per critic update, one per
+        actor update (SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M).
         """
         return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
 
@@ -265,9 +250,8 @@ class SPEQ(SAC):
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """
-        Online SAC updates: ``gradient_steps`` sampled batches (the UTD ratio), each used for
-        ``sample_reuse`` critic updates (SMR), the actor and alpha updated every ``policy_delay``
-        critic updates, targets every ``target_update_interval``.
+        Online SAC updates: ``gradient_steps`` batches (the UTD ratio), each used ``sample_reuse`` times
+        (SMR), the actor and alpha every ``policy_delay`` critic updates, targets every ``target_update_interval``.
         """
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
@@ -306,10 +290,7 @@ class SPEQ(SAC):
         self._record_counters()
 
     def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True, polyak: bool = False) -> float:
-        """
-        One SAC critic update on a batch, and the Polyak step of the targets if ``polyak``; skips
-        both and returns the loss if it is not finite.
-        """
+        """One SAC critic update and, if ``polyak``, the targets' step; both skipped on a non-finite loss (returned)."""
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         ent_coef = self.current_ent_coef()
         with th.no_grad():
@@ -347,19 +328,16 @@ class SPEQ(SAC):
         actor_loss = (ent_coef * log_prob - q_pi).mean()
         actor_losses.append(actor_loss.item())
         self.actor.optimizer.zero_grad()
-        # gradients for the actor only: the critics' weight gradients of this loss are never used
-        # (SB3 computes and then discards them), so they are not computed
+        # the actor's gradients only: SB3 computes the critics' and then discards them
         actor_loss.backward(inputs=self._actor_params)
         self.actor.optimizer.step()
         self.actor_updates += 1
 
     def stabilize(self, n_updates: int, progress_bar: bool = False) -> dict[str, float]:
         """
-        Run one offline stabilization phase: ``n_updates`` critic-only updates on the replay buffer
-        as it stands, no env interaction, actor and entropy coefficient frozen, targets Polyak-updated
-        after every update, the critics' optimizer (and its Adam state) shared with online training.
-        The schedule of ``learn()`` calls it; a phase run by hand counts in ``n_stabilization_phases``
-        but not in the schedule's ``n_scheduled_phases``.
+        One offline stabilization phase: ``n_updates`` critic updates on the replay buffer as it stands,
+        actor and alpha frozen, targets Polyak-updated after each, the critics' optimizer shared with
+        online training. A phase run by hand counts in ``n_stabilization_phases``, not in the schedule.
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
@@ -417,8 +395,7 @@ class SPEQ(SAC):
         return callback
 
     def collect_rollouts(self, *args: Any, **kwargs: Any) -> Any:
-        # phases owed from before this rollout (a checkpoint, or a callback that stopped training at
-        # a boundary), then those of its steps: after the transitions are stored, before the update
+        # phases owed from before this rollout (a checkpoint), then those of its steps, before the update
         self._run_scheduled_phases()
         rollout = super().collect_rollouts(*args, **kwargs)
         if rollout.continue_training:
@@ -447,8 +424,7 @@ class SPEQ(SAC):
         owed = self.pending_stabilization_phases
         total, callback = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if reset_num_timesteps:
-            # a new run counts its phases from step 0; the phases owed when the last one stopped (a
-            # checkpoint, a stop at a boundary: RL Zoo's -i always resets) still run first, on the buffer they were due on
+            # a new run counts from step 0; the phases owed when the last one stopped (RL Zoo's -i resets) run first
             self.n_scheduled_phases = -owed
         return total, callback
 
@@ -501,10 +477,7 @@ class SPEQ(SAC):
     def load(cls: type[SelfSPEQ], path: str | Path | Any, env: GymEnv | None = None, device: th.device | str = "auto",
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
              **kwargs: Any) -> SelfSPEQ:  # fmt: skip
-        """
-        SB3's ``load``; the keyword arguments that override saved settings are checked as the
-        constructor checks them (after loading, before any training), and must be constructor arguments.
-        """
+        """SB3's ``load``; overrides must be constructor arguments and are checked as the constructor checks them."""
         unknown = sorted(set(kwargs) - set(inspect.signature(cls.__init__).parameters))
         if unknown:
             raise ValueError(f"SPEQ.load: {unknown} are not SPEQ arguments (see help(SPEQ))")

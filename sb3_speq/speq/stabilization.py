@@ -49,13 +49,9 @@ def reference_update(
     model: SPEQ, check_finite: bool = True, updates: str = "critic", positions: np.ndarray | None = None
 ) -> th.Tensor:
     """
-    One stabilization update written plainly with SB3's pieces.
-
-    :param model: the SPEQ model whose critics are updated
-    :param check_finite: raise :class:`NonFiniteLoss` instead of stepping on a non-finite loss
-    :param updates: ``"critic"`` (the paper), or the ablations ``"critic_actor"`` and ``"actor"``
-    :param positions: buffer positions to draw from (``None``: all; early stopping holds some out)
-    :return: the critic loss (0 for ``"actor"``)
+    One stabilization update written plainly with SB3's pieces: ``updates`` is ``"critic"`` (the
+    paper) or an ablation, ``positions`` the buffer positions to draw from (``None``: all). Raises
+    :class:`NonFiniteLoss` before stepping on a non-finite loss if ``check_finite``; returns the loss.
     """
     buffer = model.replay_buffer
     assert buffer is not None
@@ -106,18 +102,12 @@ def phase_loss(
     n_layers: int,
 ) -> th.Tensor:
     """
-    The critic loss of one phase update as a pure function (what ``torch.compile`` compiles).
-
-    :param params: the online critics' parameters in the module's order, each ``(n_critics, ...)``
-    :param target_params: the target critics' parameters, same order
-    :param rows: ``(batch, width)`` rows of the frozen buffer (layout in :class:`FastStabilization`)
-    :param noise: ``(batch, A)`` standard normal noise for the next actions
-    :param masks: the online critics' dropout masks per hidden layer (``None``: no dropout)
-    :param target_masks: the target critics' dropout masks (``None``: no dropout)
-    :param ent_coef: alpha (a tensor, so a new value does not recompile)
-    :param subset: target critics the minimum is taken over (``None``: all)
-    :param widths: the column widths of ``rows``
-    :param n_layers: linear layers per critic
+    The critic loss of one phase update as a pure function (what ``torch.compile`` compiles) of the
+    online and target critics' parameters (in the module's order), ``(batch, width)`` rows of the
+    frozen buffer (columns of ``widths``, see :class:`FastStabilization`), ``(batch, A)`` standard
+    normal noise for the next actions, the dropout masks (``None``: no dropout), alpha (a tensor, so
+    a new value does not recompile), the target critics to take the minimum over (``None``: all)
+    and the linear layers per critic.
     """
     n_critics = params[0].shape[0]
     online_input = rows[:, : widths[0] + widths[1]].expand(n_critics, -1, -1)
@@ -232,12 +222,9 @@ class FastStabilization:
 
     def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
         """
-        One critic update on the rows ``indices``: the computation of :func:`reference_update`.
-
-        :param indices: ``(batch,)`` row indices into the frozen buffer
-        :param check_finite: raise :class:`NonFiniteLoss` instead of stepping on a non-finite loss
-            (this synchronises with the device, so on GPU the phase checks per block instead)
-        :return: the critic loss (detached, on the device)
+        One critic update on the frozen buffer's rows ``indices``, the computation of
+        :func:`reference_update`; returns the loss, on the device. ``check_finite`` as there (it
+        synchronises with the device, so on GPU the phase checks per block instead).
         """
         rows = self.table.index_select(0, indices)
         noise = th.randn(self.batch_size, self.action_dim, device=self.device)
@@ -269,13 +256,9 @@ class FastStabilization:
 
 class Phase:
     """
-    One stabilization phase: ``run()`` makes up to ``n_updates`` critic updates (fewer when early
-    stopping ends it) on the fast path where it applies, and returns the phase's statistics. The
+    One stabilization phase of ``model``: ``run()`` makes up to ``n_updates`` (N) critic updates, fewer
+    when early stopping ends it, on the fast path where it applies, and returns the statistics. The
     modes and gradients are left as after a phase even when an update fails.
-
-    :param model: the SPEQ model
-    :param n_updates: the most updates to make (the paper's N)
-    :param progress_bar: show a progress bar over the updates
     """
 
     def __init__(self, model: SPEQ, n_updates: int, progress_bar: bool = False):
@@ -379,13 +362,7 @@ class Phase:
 
 
 def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
-    """
-    Log a phase's statistics under ``speq/phase_*`` and the counters; print its lines at ``verbose >= 1``.
-
-    :param model: the SPEQ model the phase ran on
-    :param stats: what :meth:`Phase.run` returned
-    :param n_updates: the most updates the phase could make
-    """
+    """Log what :meth:`Phase.run` returned under ``speq/phase_*`` with the counters; print it at ``verbose >= 1``."""
     done, seconds = int(stats["updates"]), stats["seconds"]
     model.logger.record("speq/phase_updates", done)
     model.logger.record("speq/phase_updates_per_second", done / seconds if seconds > 0 else 0.0)
