@@ -1,10 +1,6 @@
 """
 Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's knobs), and the
-gradient-step count each one makes (the paper's Table 1 counts each update of each network once).
-
-    from sb3_speq.presets import make_model, dry_count
-    model = make_model("droq", "Hopper-v5", seed=0)
-    dry_count("speq", env_steps=300_000).total   # 5_400_000
+gradient steps each one makes: ``make_model("droq", "Hopper-v5", seed=0)``, ``dry_count("speq", 300_000)``.
 """
 
 from __future__ import annotations
@@ -38,20 +34,11 @@ _NO_PHASES = {"stabilization_freq": 0}
 @dataclass(frozen=True)
 class Preset:
     """
-    One system of the paper.
-
-    :param name: the name the harness accepts
-    :param description: what it is, in the paper's terms
-    :param algo: ``"sac"`` (SB3's SAC) or ``"speq"`` (this package's engine)
-    :param kwargs: constructor arguments
-    :param policy_kwargs: policy arguments (``dropout_rate``, ``n_critics`` ...)
-    :param env_dropout: take the per-environment dropout rate of ``ENV_SETTINGS``
-    :param env_target_entropy: take the per-environment (MBPO) target entropy of ``ENV_SETTINGS``;
-        ``False`` keeps SB3's ``-dim(A)``
-    :param exploration_noise: explore with the deterministic mean plus ``N(0, noise)`` in the
-        normalised action space, clipped (``exploration="mean"``), instead of SAC's sampling
-    :param early_stopping: the ``early_stopping`` fields counted in updates, given at scale 1 and
-        shrunk with ``scale`` like F and N (``None``: phases of exactly N updates)
+    One system of the paper: its ``name``, a ``description`` in the paper's terms, the ``algo``
+    (``"sac"``: SB3's SAC, ``"speq"``: this package's engine), constructor ``kwargs`` and
+    ``policy_kwargs``; whether it takes the per-environment dropout rate and target entropy of
+    ``ENV_SETTINGS``; an ``exploration_noise`` for ``exploration="mean"``; and ``early_stopping``
+    fields counted in updates at scale 1 (shrunk with ``scale`` like F and N).
     """
 
     name: str
@@ -113,16 +100,14 @@ def make_model(
     **overrides: Any,
 ) -> SAC:
     """
-    Build the model of a preset with the paper's shared settings (5,000 random steps, F = 10k,
-    N = 75k) and the environment's target entropy and dropout rate.
+    The model of a preset with the paper's shared settings (5,000 random steps, F = 10k, N = 75k) and
+    the environment's target entropy and dropout rate: an SB3 ``SAC`` or a ``SPEQ``.
 
     :param preset: a key of :data:`PRESETS`
     :param env: the environment or its id
     :param env_id: id used to look up ``ENV_SETTINGS`` when ``env`` is an object
     :param scale: shrinks random steps, F and N together (CPU-sized runs)
-    :param overrides: constructor arguments that win over the preset's; a ``policy_kwargs`` or
-        ``early_stopping`` dict is merged into the preset's
-    :return: an SB3 ``SAC`` or a ``SPEQ``
+    :param overrides: constructor arguments over the preset's (``policy_kwargs``, ``early_stopping`` merged)
     """
     if preset not in PRESETS:
         raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
@@ -173,20 +158,10 @@ class GradientCount:
 
 def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: float = 1.0, **overrides: Any) -> GradientCount:
     """
-    The gradient steps a preset makes in ``env_steps`` without running it.
-
-    The paper's Table 1 counts updates from the first env step, so the default ``learning_starts``
-    is 0 here; pass the real value to predict a run (``model_gradient_count`` of a finished run
-    then matches exactly).
-
-    For ``speq_adaptive`` the count is the maximum, every phase running all N updates.
-
-    :param preset: a key of :data:`PRESETS`
-    :param env_steps: env steps of the run
-    :param learning_starts: env steps before the first update
-    :param scale: as in :func:`make_model`
-    :param overrides: constructor arguments that win over the preset's, as in :func:`make_model`
-    :return: the counts
+    The gradient steps a preset makes in ``env_steps`` without running it (for ``speq_adaptive``, the
+    maximum). The paper's Table 1 counts from the first env step, hence ``learning_starts=0``; with
+    the run's value it matches ``model_gradient_count`` of the finished run. ``scale`` and
+    ``overrides`` as in :func:`make_model`.
     """
     spec = PRESETS[preset]
     kw = {**spec.kwargs, **overrides}

@@ -1,11 +1,4 @@
-"""
-Diagnostics of the critics: how far their estimate is from the returns the agent really got.
-
-Dropout critics exist to control overestimation (DroQ; the paper, Section 3), so the first thing to
-check when a phase does not help is the Q-bias: the critics' estimate ``Q(s, a)`` of the transitions
-of the last episodes in the replay buffer against the discounted Monte-Carlo return that followed
-them.
-"""
+"""The critics' Q-bias: their estimate on the buffer's last episodes against the returns that followed (Section 3)."""
 
 from __future__ import annotations
 
@@ -15,6 +8,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch as th
 from stable_baselines3.common.utils import obs_as_tensor
+
+from sb3_speq.common.buffers import transitions
 
 if TYPE_CHECKING:
     from stable_baselines3 import SAC
@@ -29,13 +24,9 @@ def _chronological(buffer_size: int, pos: int, full: bool) -> np.ndarray:
 
 def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
     """
-    The critics' estimate on the last ``n_episodes`` complete episodes of the replay buffer against
-    their discounted Monte-Carlo returns.
-
-    Critics are evaluated with dropout off (eval mode), and their modes are restored afterwards.
-    Episodes cut by a time limit have no return for the steps beyond the limit, so their last states
-    are left out until the missing tail weighs at most ``TAIL_WEIGHT`` (``gamma^k <= 0.05``, the
-    last 299 states for ``gamma = 0.99``).
+    The critics' estimate (dropout off) on the last ``n_episodes`` complete episodes of the replay
+    buffer against their discounted Monte-Carlo returns. The last states of an episode cut by a time
+    limit are left out until the missing tail weighs at most ``TAIL_WEIGHT`` (299 for ``gamma = 0.99``).
 
     :param model: a SAC or SPEQ model with a replay buffer
     :param n_episodes: episodes (per env, newest first) to use
@@ -77,12 +68,8 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
     if not rows:
         return {**nan, "n_states": 0.0}
     row_idx, env_idx, mc = np.concatenate(rows), np.concatenate(envs), np.concatenate(returns)
-    observations = buffer.observations
-    if isinstance(observations, dict):
-        obs_np: np.ndarray | dict[str, np.ndarray] = {k: v[row_idx, env_idx] for k, v in observations.items()}
-    else:
-        obs_np = observations[row_idx, env_idx]
-    actions = buffer.actions[row_idx, env_idx]
+    data = transitions(buffer, row_idx, env_idx)
+    obs_np, actions = data["obs"], data["actions"]
     critic = model.critic
     was_training = critic.training
     critic.set_training_mode(False)

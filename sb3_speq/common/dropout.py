@@ -1,12 +1,7 @@
 """
-Dropout whose mask is drawn by sampling the dropped positions instead of one uniform per element.
-
-Why: on CPU, ``torch.nn.functional.dropout`` draws one random number per element with the
-Mersenne-Twister engine, about 0.4 ms per 256x256 activation on the 2-core Xeon this package is
-developed on. At the dropout rates SPEQ uses (1e-4 to 1e-1) almost every draw is wasted. The
-positions of the zeros of an i.i.d. Bernoulli(p) mask are the partial sums of i.i.d. geometric gaps,
-so drawing ``~n*p`` geometric variables gives a mask with exactly the same distribution (up to the
-float64 resolution of the uniform draws) for a small fraction of the cost.
+Dropout masks drawn by sampling the dropped positions (partial sums of i.i.d. geometric gaps: the
+same distribution as one Bernoulli draw per element) instead of one random number per element: at
+SPEQ's rates (1e-4 to 1e-1) almost every per-element draw is wasted (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -15,26 +10,18 @@ import math
 
 import torch as th
 
-#: Above this rate the geometric sampler draws almost as many numbers as the dense one.
+#: above this rate the geometric sampler draws almost as many numbers as the dense one
 SPARSE_MAX_RATE = 0.25
 
 
 def dropped_positions(numel: int, p: float, device: th.device | str = "cpu") -> th.Tensor:
     """
-    Flat positions of the zeros of an i.i.d. Bernoulli mask with drop probability ``p``.
-
-    Each gap between two dropped positions is Geometric(p): ``floor(log(V) / log(1 - p))``
-    with ``V`` uniform on (0, 1].
-
-    :param numel: number of elements of the mask
-    :param p: probability that an element is dropped, in (0, 1)
-    :param device: where to draw the random numbers
-    :return: a sorted int64 tensor of distinct positions in ``[0, numel)``
+    Sorted flat positions of the zeros of an i.i.d. Bernoulli(``p``) mask of ``numel`` elements: each
+    gap between two is Geometric(p), ``floor(log(V) / log(1 - p))`` with ``V`` uniform on (0, 1].
     """
     log_keep = math.log1p(-p)
     mean = numel * p
-    # Draw enough gaps to cover ``numel`` elements with overwhelming probability (8 sigma); the
-    # loop below keeps the result exact in the rare case they do not.
+    # enough gaps to cover numel elements with overwhelming probability (8 sigma); the loop keeps it exact
     n_draws = int(mean + 8.0 * math.sqrt(mean) + 16)
     chunks = []
     start = 0
@@ -53,18 +40,9 @@ def dropped_positions(numel: int, p: float, device: th.device | str = "cpu") -> 
 
 class PositionPool:
     """
-    Dropped positions for many masks of one size, drawn together.
-
-    One Bernoulli process over ``masks_per_draw * numel`` elements is ``masks_per_draw`` independent
-    masks of ``numel`` elements, so drawing them at once changes nothing in distribution; it replaces
-    a dozen small tensor operations per mask by a list pop, which matters on the hot path (each short
-    serial section between two multithreaded kernels was measured to cost more inside the update
-    than in isolation).
-
-    :param numel: elements per mask
-    :param p: drop probability, in (0, 1)
-    :param device: where to draw
-    :param masks_per_draw: masks drawn together
+    Dropped positions for ``masks_per_draw`` masks of ``numel`` elements drawn as one Bernoulli process
+    (the same distribution as independent masks): a list pop per mask instead of a dozen small tensor
+    operations on the hot path.
     """
 
     def __init__(self, numel: int, p: float, device: th.device | str = "cpu", masks_per_draw: int = 64):
@@ -86,19 +64,14 @@ class PositionPool:
 
 class MaskSampler:
     """
-    Inverted-dropout masks for activations of a given shape: 0 where a unit is dropped, ``1 / (1 - p)``
-    where it is kept, each element dropped independently with probability ``p``.
+    Inverted-dropout masks (0 where a unit is dropped with probability ``p``, ``1 / (1 - p)`` elsewhere).
 
     :param p: drop probability, in [0, 1)
-    :param method: ``"sparse"`` (the dropped positions drawn as geometric gaps, see
-        :func:`dropped_positions`), ``"torch"`` (one Bernoulli draw per element with torch's
-        generator) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, where it is measured
-        faster, torch otherwise (on CUDA the dense Philox sampler is fast and needs no host
-        synchronisation)
-    :param reuse: keep one buffer per shape and rewrite only the positions that change (the
-        previous and the new dropped ones) instead of allocating a mask per draw. A reused mask is
-        overwritten by the next draw of the same shape, so only a caller that is done with a mask
-        before drawing the next one (a phase update) may ask for it
+    :param method: ``"sparse"`` (:func:`dropped_positions`), ``"torch"`` (one Bernoulli draw per
+        element) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, torch otherwise (on CUDA
+        the dense sampler is fast and needs no host synchronisation)
+    :param reuse: rewrite one buffer per shape where the dropped positions change instead of a new
+        mask per draw (for a caller done with each mask before the next draw, as a phase update)
     """
 
     def __init__(self, p: float, method: str = "auto", reuse: bool = False):

@@ -1,12 +1,7 @@
 """
-RL Baselines3 Zoo integration: ``rl_zoo3 train --algo speq`` and friends.
-
-RL Zoo has no plugin mechanism: ``--algo`` choices come from the dict ``rl_zoo3.utils.ALGOS`` and the
-default hyperparameters from ``<rl_zoo3>/hyperparams/{algo}.yml``. :func:`register` adds SPEQ to
-that dict, its Optuna sampler and converter to ``rl_zoo3.hyperparams_opt``, and points the experiment
-manager at this package's ``speq.yml`` when the user gives no ``--conf-file``. It runs automatically
-when ``rl_zoo3`` is imported (the ``sb3_speq_zoo.pth`` startup hook installed with the package), or
-explicitly through the ``sb3-speq-zoo`` command.
+RL Baselines3 Zoo integration: ``rl_zoo3 train --algo speq`` and friends. RL Zoo has no plugin
+mechanism, so :func:`register` (run when ``rl_zoo3`` is imported, by the package's ``.pth`` startup
+hook, or by ``sb3-speq-zoo``) adds SPEQ, its sampler and its YAML to RL Zoo's tables (docs/zoo.md).
 """
 
 from __future__ import annotations
@@ -22,13 +17,7 @@ ZOO_ALGOS = ("speq",)
 
 
 def hyperparams_path(algo: str = "speq") -> Path:
-    """
-    Path of the RL Zoo YAML shipped with this package (``sb3_speq/hyperparams``; the repository's
-    top-level ``hyperparams/`` is a link to that folder, so there is one file).
-
-    :param algo: algorithm name, the file is ``{algo}.yml``
-    :return: the path, valid for wheel and editable installs
-    """
+    """The RL Zoo YAML ``{algo}.yml`` shipped in ``sb3_speq/hyperparams`` (the repository's ``hyperparams/`` links to it)."""
     return Path(str(resources.files("sb3_speq.hyperparams") / f"{algo}.yml"))
 
 
@@ -67,10 +56,9 @@ def _default_config(init: Any) -> Any:
 
 def _load_trial(read: Any) -> Any:
     """
-    ``--trial-id``: the trial's parameters over the YAML's, ``-params`` over both, as RL Zoo does, but
-    also for trial 0 (RL Zoo tests ``and self.trial_id``) and with the sampled ``dropout_rate`` and
-    early-stopping fields merged into the YAML's ``policy_kwargs`` and ``early_stopping`` (RL Zoo
-    would replace them, losing e.g. ``net_arch``).
+    ``--trial-id``: the trial's parameters over the YAML's, ``-params`` over both, also for trial 0
+    (RL Zoo tests ``and self.trial_id``), with the sampled fields merged into the YAML's
+    ``policy_kwargs`` and ``early_stopping`` (RL Zoo would replace them, losing e.g. ``net_arch``).
     """
 
     @functools.wraps(read)
@@ -105,10 +93,8 @@ def _load_trial(read: Any) -> Any:
 
 def _distributed_storage(optimize: Any) -> Any:
     """
-    With a database ``--storage``, open it with :func:`sb3_speq.zoo.storage.open_storage` (clear
-    errors, tables created safely by workers that start at once, heartbeats that fail and retry a
-    killed worker's trial) and create or load the study with :func:`~sb3_speq.zoo.storage.open_study`.
-    ``SB3_SPEQ_HEARTBEAT_INTERVAL`` sets the heartbeat in seconds (0: off).
+    A database ``--storage`` through :func:`~sb3_speq.zoo.storage.open_storage` and :func:`~sb3_speq.zoo.storage.open_study`,
+    with a heartbeat of ``SB3_SPEQ_HEARTBEAT_INTERVAL`` seconds (0: off).
     """
 
     @functools.wraps(optimize)
@@ -149,10 +135,8 @@ def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
 
 def _keep_policy_kwargs(objective: Any) -> Any:
     """
-    RL Zoo replaces ``policy_kwargs`` with the sampled one; for SPEQ the sampled keys are merged
-    into the YAML's instead, so e.g. a configured ``net_arch`` survives tuning of ``dropout_rate``.
-    The sampler also learns the budget (its F and N ranges scale with it) and which keys the user
-    pinned with ``-params`` (those are not sampled).
+    The sampled ``policy_kwargs`` merged into the YAML's (RL Zoo replaces them); the sampler also
+    learns the budget (F and N ranges scale with it) and the keys pinned with ``-params``.
     """
 
     @functools.wraps(objective)

@@ -1,11 +1,4 @@
-"""
-``sb3-speq-zoo``: RL Zoo's command line with SPEQ registered, for environments without the
-startup hook. Same sub-commands and flags as ``rl_zoo3`` plus ``record_video``::
-
-    sb3-speq-zoo train --algo speq --env Hopper-v5
-    sb3-speq-zoo enjoy --algo speq --env Hopper-v5 -f logs/
-    sb3-speq-zoo record_video --algo speq --env Hopper-v5 -f logs/ -n 1000
-"""
+"""``sb3-speq-zoo``: ``rl_zoo3``'s command line (and ``record_video``) with SPEQ registered, without the startup hook."""
 
 from __future__ import annotations
 

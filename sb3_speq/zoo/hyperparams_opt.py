@@ -14,30 +14,22 @@ BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.
 #: ``early_stopping`` and the keys the user pinned with ``-params`` (set around RL Zoo's objective)
 EXPERIMENT: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("EXPERIMENT", default=None)
 
-#: the paper's sweeps: F from 5k to 100k and N up to ~100k on Humanoid; the ranges extend below
-#: them so small environments and short budgets can be tuned too, and shrink with the budget
+#: the paper swept F from 5k to 100k and N up to ~100k; these extend below, for short budgets
 STABILIZATION_FREQ_RANGE = (1_000, 50_000)
 STABILIZATION_STEPS_RANGE = (1_000, 150_000)
 DROPOUT_RATE_RANGE = (1e-4, 0.2)
 LEARNING_RATE_RANGE = (1e-4, 1e-3)
 BATCH_SIZES = (64, 128, 256, 512)
-#: early stopping (searched when the configuration sets ``early_stopping``): patience in
-#: updates, scaled with the budget like N, and the relative improvement that counts
+#: early stopping's patience (scaled with the budget like N) and min_delta, when it is configured
 PATIENCE_RANGE = (1_000, 30_000)
 MIN_DELTA_RANGE = (0.0, 0.05)
 
 
 def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:
     """
-    The F and N ranges searched for a budget of ``n_timesteps`` env steps.
-
-    F goes up to half the budget (so every trial runs at least two phases once learning has
-    started), and both ranges shrink by the same factor when the budget is below 100k, which keeps
-    the paper's ratio of phase updates to env steps within the search space.
-
-    :param n_timesteps: the trial's budget (``None``: the unscaled ranges)
-    :param n_envs: number of parallel envs (F is kept >= n_envs)
-    :return: ``(F_low, F_high), (N_low, N_high)``
+    The ``(F_low, F_high), (N_low, N_high)`` searched for ``n_timesteps`` env steps (``None``: unscaled):
+    F up to half the budget (two phases per trial), both shrunk by the same factor below 100k (the
+    paper's ratio of phase updates to env steps stays inside), F >= ``n_envs``.
     """
     (f_low, f_high), (n_low, n_high) = STABILIZATION_FREQ_RANGE, STABILIZATION_STEPS_RANGE
     if n_timesteps is None or n_timesteps <= 0:
@@ -50,19 +42,9 @@ def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, i
 
 def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    Sample SPEQ hyperparameters (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature).
-
-    With ``early_stopping`` in the configuration (adaptive phases), its ``patience`` and
-    ``min_delta`` are searched too (trial parameters ``early_stopping.patience`` and
-    ``early_stopping.min_delta``; the other fields keep their configured values). A key given with
-    ``-params`` on the command line is pinned: it is not sampled, so the trial keeps the given
-    value (RL Zoo would otherwise overwrite it with the sampled one).
-
-    :param trial: the Optuna trial
-    :param n_actions: action dimension (unused)
-    :param n_envs: number of parallel envs (F is kept >= n_envs)
-    :param additional_args: RL Zoo's extra arguments (unused)
-    :return: keyword arguments for ``SPEQ``
+    SPEQ keyword arguments for an Optuna trial (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature): F, N,
+    dropout, learning rate and batch size, and with ``early_stopping`` configured its ``patience`` and
+    ``min_delta`` (trial parameters ``early_stopping.<field>``). Keys pinned with ``-params`` are not sampled.
     """
     experiment = EXPERIMENT.get() or {}
     pinned: set[str] = set(experiment.get("pinned", ()))
@@ -99,13 +81,8 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
 
 def convert_speq_params(sampled_params: dict[str, Any], early_stopping: dict[str, Any] | None = None) -> dict[str, Any]:
     """
-    Turn a trial's parameters into ``SPEQ`` keyword arguments (RL Zoo's ``HYPERPARAMS_CONVERTER``,
-    used by ``--trial-id`` to reload a trial).
-
-    :param sampled_params: ``trial.params``
-    :param early_stopping: the configured early-stopping fields the sampled ones are merged into
-    :return: keyword arguments for ``SPEQ``; ``dropout_rate`` goes into ``policy_kwargs``, merged
-        with the configured ones, and ``early_stopping.<field>`` into ``early_stopping``
+    ``SPEQ`` keyword arguments from ``trial.params`` (RL Zoo's ``HYPERPARAMS_CONVERTER``, for ``--trial-id``):
+    ``dropout_rate`` merged into the configured ``policy_kwargs``, ``early_stopping.<field>`` into ``early_stopping``.
     """
     hyperparams = {k: v for k, v in sampled_params.items() if not k.startswith("early_stopping.")}
     sampled_stopping = {k.split(".", 1)[1]: v for k, v in sampled_params.items() if k.startswith("early_stopping.")}

@@ -1,12 +1,6 @@
 """
-Optuna storage for tuning across machines: one study in a relational database (PostgreSQL, MySQL,
-SQLite) filled by many workers, with heartbeats so that a killed worker's trial fails and is retried.
-
-    from sb3_speq.zoo.storage import open_storage, open_study
-    storage = open_storage("postgresql+psycopg://optuna:secret@db-host/optuna", heartbeat_interval=60)
-    study = open_study(storage, "speq-hopper", directions=["maximize"])
-
-A ``.log`` path is a journal file instead (several processes on one machine, no heartbeat).
+Optuna storage for tuning across machines: one study in a database filled by many workers, with
+heartbeats so that a killed worker's trial fails and is retried (docs/zoo.md).
 """
 
 from __future__ import annotations
@@ -35,21 +29,14 @@ def open_storage(
     max_retry: int | None = MAX_RETRY,
 ) -> optuna.storages.BaseStorage:
     """
-    An Optuna storage for ``url``, checked before anything is created in it.
+    An Optuna storage for ``url``: the server reached once first (a :class:`StorageError` when the
+    URL does not parse, the server is down or the credentials are wrong), the tables created safely
+    by workers that start at once, and heartbeats on (a stale trial fails and is tried again).
 
-    For a database URL, the server is reached once first (a clear :class:`StorageError` when the
-    URL does not parse, the server is down or the credentials are wrong), Optuna's tables are
-    created safely when several workers start at once on a fresh database (a worker that loses the
-    race for ``CREATE TABLE`` tries again and finds them), and heartbeats are on: a trial whose
-    worker stopped beating for ``grace_period`` seconds becomes FAIL the next time any worker
-    starts a trial, and ``RetryFailedTrialCallback`` enqueues its parameters again.
-
-    :param url: a SQLAlchemy URL (``postgresql+psycopg://user:password@host:port/db``) or a journal
-        ``.log`` path
+    :param url: a SQLAlchemy URL (``postgresql+psycopg://user:password@host:port/db``) or a journal ``.log`` path
     :param heartbeat_interval: seconds between heartbeats (``None``: no heartbeat)
     :param grace_period: seconds without a heartbeat before a trial is stale (default: twice the interval)
     :param max_retry: how many times the parameters of a failed trial are tried again
-    :return: the storage
     """
     if url.endswith(".log"):
         from optuna.storages.journal import JournalFileBackend
@@ -95,14 +82,9 @@ def open_study(
     **kwargs: Any,
 ) -> optuna.Study:
     """
-    Create the study, or load it if another worker (or an earlier run) created it, and refuse one
-    that exists with other directions (nothing in it is changed then).
-
-    :param storage: from :func:`open_storage`, or a URL
-    :param study_name: the study's name, shared by every worker
-    :param directions: ``"maximize"`` / ``"minimize"`` per objective
-    :param kwargs: passed to ``optuna.create_study`` (``sampler``, ``pruner``)
-    :return: the study
+    Create the study ``study_name`` in ``storage`` (from :func:`open_storage`, or a URL) or load it,
+    and refuse one that exists with other ``directions`` (left unchanged); ``kwargs`` go to
+    ``optuna.create_study``.
     """
     if isinstance(storage, str):
         storage = open_storage(storage)
