@@ -65,14 +65,9 @@ def td_target(
     subset: th.Tensor | None,
 ) -> th.Tensor:
     """
-    The soft TD target ``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``.
-
-    :param rewards: ``(batch, 1)``
-    :param discounts: ``gamma (1 - d)``, ``(batch, 1)``
-    :param next_q: ``(n_critics, batch, 1)`` target Q-values at ``(s', a')``
-    :param next_log_prob: ``(batch, 1)``
-    :param ent_coef: alpha
-    :param subset: target critics to take the minimum over (``None``: all)
+    The soft TD target ``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))`` from ``(batch, 1)``
+    rewards, discounts ``gamma (1 - d)`` and log-probabilities, ``(n_critics, batch, 1)`` target
+    Q-values and the target critics to take the minimum over (``subset``; ``None``: all).
     """
     if subset is not None:
         next_q = next_q.index_select(0, subset)

@@ -39,12 +39,9 @@ def ensemble_forward(
     all ``n`` critics in one batched matmul per layer. The module and the phase (eager or compiled) call it.
 
     :param h: ``(n, batch, in)`` input of each critic
-    :param weights: per layer, ``(n, in, out)``
-    :param biases: per layer, ``(n, 1, out)``
-    :param ln_weights: per hidden layer, ``(n, 1, out)`` (empty: no LayerNorm)
-    :param ln_biases: per hidden layer, ``(n, 1, out)``
-    :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks, or ``None`` for no dropout
-    :param activation: the hidden activation
+    :param weights: per layer ``(n, in, out)``, and ``biases``, ``ln_weights``, ``ln_biases`` (empty:
+        no LayerNorm) per layer ``(n, 1, out)``
+    :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks (``None``: no dropout)
     :return: ``(n, batch, 1)`` Q-values
     """
     for idx in range(len(weights) - 1):

@@ -13,14 +13,10 @@ if TYPE_CHECKING:
 
 def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: int = 1) -> int:
     """
-    The phases owed after ``num_timesteps`` env steps: one per multiple ``k F`` of ``freq`` with
-    ``learning_starts <= k F <= num_timesteps``. A function of what is saved with the model, so a
-    model saved at any moment resumes to the phases of the uninterrupted run.
-
-    :param num_timesteps: env steps so far (summed over envs)
-    :param freq: F (0: no phases)
-    :param learning_starts: no phase before this many env steps
-    :param n_updates: N (0: no phases)
+    The phases owed after ``num_timesteps`` env steps (summed over envs): one per multiple ``k F`` of
+    ``freq`` with ``learning_starts <= k F <= num_timesteps``, none when F or N (``n_updates``) is 0.
+    A function of what is saved with the model, so a model saved at any moment resumes to the phases
+    of the uninterrupted run.
     """
     if freq <= 0 or n_updates <= 0 or num_timesteps < max(learning_starts, freq):
         return 0

@@ -16,14 +16,7 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import (
-    GymEnv,
-    MaybeCallback,
-    ReplayBufferSamples,
-    Schedule,
-    TrainFreq,
-    TrainFrequencyUnit,
-)
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
@@ -212,8 +205,7 @@ class SPEQ(SAC):
 
     def _check_schedule(self, env: VecEnv) -> None:
         """F must not be crossed twice by one rollout, or phases would be skipped."""
-        freq = self.train_freq
-        assert isinstance(freq, TrainFreq)  # once the model is set up
+        freq: Any = self.train_freq  # a TrainFreq once the model is set up
         per_rollout = freq.frequency * env.num_envs if freq.unit == TrainFrequencyUnit.STEP else 0
         if self.stabilization_freq and self.stabilization_freq < per_rollout:
             raise ValueError(
@@ -255,38 +247,32 @@ class SPEQ(SAC):
         """
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
-        optimizers = [self.actor.optimizer, self.critic.optimizer]
-        if self.ent_coef_optimizer is not None:
-            optimizers += [self.ent_coef_optimizer]
-        self._update_learning_rate(optimizers)
-
-        ent_coefs, critic_losses = [], []
-        actor_losses: list[float] = []
-        ent_coef_losses: list[float] = []
+        optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
+        self._update_learning_rate([optimizer for optimizer in optimizers if optimizer is not None])
+        logs: dict[str, list[float]] = {"ent_coef": [], "critic_loss": [], "actor_loss": [], "ent_coef_loss": []}
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             for _ in range(self.sample_reuse):
                 if self.use_sde:
                     self.actor.reset_noise()
-                ent_coefs.append(self.current_ent_coef().item())
+                logs["ent_coef"].append(self.current_ent_coef().item())
                 polyak = gradient_step % self.target_update_interval == 0
-                critic_losses.append(self._critic_update(replay_data, polyak=polyak))
-                if not np.isfinite(critic_losses[-1]):
-                    raise NonFiniteLossError(f"online critic loss is {critic_losses[-1]} at timestep {self.num_timesteps}")
+                logs["critic_loss"].append(self._critic_update(replay_data, polyak=polyak))
+                if not np.isfinite(logs["critic_loss"][-1]):
+                    raise NonFiniteLossError(
+                        f"online critic loss is {logs['critic_loss'][-1]} at timestep {self.num_timesteps}"
+                    )
                 self.critic_updates_online += 1
                 if self.critic_updates_online % self.policy_delay == 0:
-                    self._actor_update(replay_data, actor_losses, ent_coef_losses)
+                    self._actor_update(replay_data, logs)
                 if polyak:
                     polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
-        self.logger.record("train/ent_coef", np.mean(ent_coefs))
-        self.logger.record("train/critic_loss", np.mean(critic_losses))
-        if actor_losses:
-            self.logger.record("train/actor_loss", np.mean(actor_losses))
-        if ent_coef_losses:
-            self.logger.record("train/ent_coef_loss", np.mean(ent_coef_losses))
+        for key, values in logs.items():
+            if values:
+                self.logger.record(f"train/{key}", np.mean(values))
         self._record_counters()
 
     def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True, polyak: bool = False) -> float:
@@ -311,22 +297,23 @@ class SPEQ(SAC):
                 th._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
         return value
 
-    def _actor_update(self, replay_data: ReplayBufferSamples, actor_losses: list[float], ent_coef_losses: list[float]) -> None:
-        """One SAC actor update and, when alpha is learned, one entropy-coefficient update."""
+    def _actor_update(self, replay_data: ReplayBufferSamples, logs: dict[str, list[float]] | None = None) -> None:
+        """One SAC actor update and, when alpha is learned, one entropy-coefficient update; losses go to ``logs``."""
+        logs = {"actor_loss": [], "ent_coef_loss": []} if logs is None else logs
         ent_coef = self.current_ent_coef()
         actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
         log_prob = log_prob.reshape(-1, 1)
         if self.ent_coef_optimizer is not None and self.log_ent_coef is not None:
             assert isinstance(self.target_entropy, float)
             ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
-            ent_coef_losses.append(ent_coef_loss.item())
+            logs["ent_coef_loss"].append(ent_coef_loss.item())
             self.ent_coef_optimizer.zero_grad()
             ent_coef_loss.backward()
             self.ent_coef_optimizer.step()
         q_pi = th.stack(self.critic(replay_data.observations, actions_pi))
         q_pi = q_pi.mean(dim=0) if self.actor_q_reduction == "mean" else q_pi.min(dim=0).values
         actor_loss = (ent_coef * log_prob - q_pi).mean()
-        actor_losses.append(actor_loss.item())
+        logs["actor_loss"].append(actor_loss.item())
         self.actor.optimizer.zero_grad()
         # the actor's gradients only: SB3 computes the critics' and then discards them
         actor_loss.backward(inputs=self._actor_params)
@@ -411,22 +398,10 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
-
-    def _setup_learn(
-        self,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        reset_num_timesteps: bool = True,
-        tb_log_name: str = "run",
-        progress_bar: bool = False,
-    ) -> tuple[int, BaseCallback]:
-        owed = self.pending_stabilization_phases
-        total, callback = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if reset_num_timesteps:
             # a new run counts from step 0; the phases owed when the last one stopped (RL Zoo's -i resets) run first
-            self.n_scheduled_phases = -owed
-        return total, callback
+            self.n_scheduled_phases = -self.pending_stabilization_phases
+        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1

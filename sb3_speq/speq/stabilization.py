@@ -11,7 +11,6 @@ compiled). See docs/speq.md and docs/performance.md.
 from __future__ import annotations
 
 import math
-import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -67,7 +66,7 @@ def reference_update(
             raise NonFiniteLoss(loss)
         polyak_update(model.critic.parameters(), model.critic_target.parameters(), model.tau)
     if updates in ("critic_actor", "actor"):
-        model._actor_update(replay_data, [], [])
+        model._actor_update(replay_data)
         loss = 0.0 if updates == "actor" else loss
     return th.tensor(loss)
 
@@ -376,7 +375,6 @@ def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
         f"SPEQ stabilization phase {model.n_stabilization_phases}: {done} critic updates in {seconds:.1f} s "
         f"(timestep {model.num_timesteps}, critic loss {stats['critic_loss_start']:.4g} -> {stats['critic_loss_end']:.4g}, "
         f"Q-bias {stats['q_bias_before']:.4g} -> {stats['q_bias_after']:.4g}" + (", compiled)" if stats["compiled"] else ")"),
-        file=sys.stdout,
     )
     if "val_first" in stats:
         settings, best_step = model.early_stopping, stats["val_best_step"]  # nan: the phase ended within the warm-up
@@ -386,5 +384,4 @@ def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
             f"at update {best_step:.0f} -> {stats['val_last']:.4g}; "
             + (f"stopped early after {done} of {n_updates}" if stats["stopped_early"] else f"ran all {done}")
             + (", best critics restored" if restored else ""),
-            file=sys.stdout,
         )
