@@ -36,9 +36,9 @@ def register() -> None:
     manager = exp_manager.ExperimentManager
     if not getattr(manager, "_sb3_speq_patched", False):
         manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
-        manager.objective = _keep_policy_kwargs(manager.objective)  # type: ignore[method-assign]
-        manager.hyperparameters_optimization = _distributed_storage(manager.hyperparameters_optimization)  # type: ignore[method-assign]
-        manager.read_hyperparameters = _load_trial(manager.read_hyperparameters)  # type: ignore[method-assign]
+        for name, replacement in [("objective", _objective), ("hyperparameters_optimization", _optimize),
+                                  ("read_hyperparameters", _read_hyperparameters)]:  # fmt: skip
+            setattr(manager, name, _for_speq(getattr(manager, name), replacement))
         manager._sb3_speq_patched = True  # type: ignore[attr-defined]
 
 
@@ -54,76 +54,70 @@ def _default_config(init: Any) -> Any:
     return wrapper
 
 
-def _load_trial(read: Any) -> Any:
+def _for_speq(original: Any, replacement: Any) -> Any:
+    """An ``ExperimentManager`` method: ``replacement(self, original, ...)`` for SPEQ, ``original`` otherwise."""
+
+    @functools.wraps(original)
+    def method(self: Any, *args: Any) -> Any:
+        return replacement(self, original, *args) if self.algo in ZOO_ALGOS else original(self, *args)
+
+    return method
+
+
+def _read_hyperparameters(self: Any, read: Any) -> Any:
     """
     ``--trial-id``: the trial's parameters over the YAML's, ``-params`` over both, also for trial 0
     (RL Zoo tests ``and self.trial_id``), with the sampled fields merged into the YAML's
     ``policy_kwargs`` and ``early_stopping`` (RL Zoo would replace them, losing e.g. ``net_arch``).
     """
+    from collections import OrderedDict
 
-    @functools.wraps(read)
-    def wrapper(self: Any) -> Any:
-        trial_id = self.trial_id
-        if self.algo not in ZOO_ALGOS or not (self.storage and self.study_name) or trial_id is None:
-            return read(self)
-        from collections import OrderedDict
+    from sb3_speq.zoo import hyperparams_opt
 
-        from sb3_speq.zoo import hyperparams_opt
-
-        self.trial_id = None
-        try:
-            hyperparams, _ = read(self)
-        finally:
-            self.trial_id = trial_id
-        print(f"Loading trial {trial_id} of study {self.study_name!r}")
-        params = self.load_trial(self.storage, self.study_name, trial_id, convert=False)
-        base = hyperparams.get("policy_kwargs")
-        base = eval(base) if isinstance(base, str) else dict(base or {})  # RL Zoo evaluates the YAML's string later too
-        token = hyperparams_opt.BASE_POLICY_KWARGS.set(base)
-        try:
-            converted = hyperparams_opt.convert_speq_params(params, _as_dict(hyperparams.get("early_stopping")))
-        finally:
-            hyperparams_opt.BASE_POLICY_KWARGS.reset(token)
-        custom = self.custom_hyperparams or {}
-        hyperparams.update({k: v for k, v in converted.items() if k not in custom})
-        return hyperparams, OrderedDict(sorted(hyperparams.items()))
-
-    return wrapper
+    trial_id = self.trial_id
+    if not (self.storage and self.study_name) or trial_id is None:
+        return read(self)
+    self.trial_id = None
+    try:
+        hyperparams, _ = read(self)
+    finally:
+        self.trial_id = trial_id
+    print(f"Loading trial {trial_id} of study {self.study_name!r}")
+    params = self.load_trial(self.storage, self.study_name, trial_id, convert=False)
+    base = hyperparams.get("policy_kwargs")
+    base = eval(base) if isinstance(base, str) else dict(base or {})  # RL Zoo evaluates the YAML's string later too
+    with hyperparams_opt.sampling(base):
+        converted = hyperparams_opt.convert_speq_params(params, _as_dict(hyperparams.get("early_stopping")))
+    custom = self.custom_hyperparams or {}
+    hyperparams.update({k: v for k, v in converted.items() if k not in custom})
+    return hyperparams, OrderedDict(sorted(hyperparams.items()))
 
 
-def _distributed_storage(optimize: Any) -> Any:
+def _optimize(self: Any, optimize: Any) -> Any:
     """
     A database ``--storage`` through :func:`~sb3_speq.zoo.storage.open_storage` and :func:`~sb3_speq.zoo.storage.open_study`,
     with a heartbeat of ``SB3_SPEQ_HEARTBEAT_INTERVAL`` seconds (0: off).
     """
+    if self.storage is None or self.storage.endswith(".log"):
+        return optimize(self)
+    import optuna
 
-    @functools.wraps(optimize)
-    def wrapper(self: Any) -> Any:
-        if self.algo not in ZOO_ALGOS or self.storage is None or self.storage.endswith(".log"):
-            return optimize(self)
-        import optuna
+    from sb3_speq.zoo.storage import HEARTBEAT_INTERVAL, open_storage, open_study
 
-        from sb3_speq.zoo.storage import HEARTBEAT_INTERVAL, open_storage, open_study
+    storage = open_storage(self.storage, int(os.environ.get("SB3_SPEQ_HEARTBEAT_INTERVAL", HEARTBEAT_INTERVAL)) or None)
+    original = optuna.create_study
 
-        interval = int(os.environ.get("SB3_SPEQ_HEARTBEAT_INTERVAL", HEARTBEAT_INTERVAL)) or None
-        storage = open_storage(self.storage, heartbeat_interval=interval)
-        original = optuna.create_study
+    def create_study(*, study_name: str | None = None, direction: str = "maximize", **kwargs: Any) -> optuna.Study:
+        if study_name is None:
+            raise ValueError("--study-name is needed with a database --storage: without it every worker makes its own study")
+        kwargs.pop("storage", None), kwargs.pop("load_if_exists", None)
+        return open_study(storage, study_name, [direction], **kwargs)
 
-        def create_study(*, study_name: str | None = None, direction: str = "maximize", **kwargs: Any) -> optuna.Study:
-            if study_name is None:
-                raise ValueError(
-                    "--study-name is needed with a database --storage: without it every worker makes its own study"
-                )
-            kwargs.pop("storage", None), kwargs.pop("load_if_exists", None)
-            return open_study(storage, study_name, [direction], **kwargs)
-
-        optuna.create_study = create_study  # type: ignore[assignment]
-        try:
-            return optimize(self)
-        finally:
-            optuna.create_study = original
-
-    return wrapper
+    optuna.create_study = create_study  # type: ignore[assignment]
+    try:
+        return optimize(self)
+    finally:
+        optuna.create_study = original
 
 
 def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
@@ -133,37 +127,19 @@ def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
     return asdict(early_stopping) if is_dataclass(early_stopping) and not isinstance(early_stopping, type) else early_stopping
 
 
-def _keep_policy_kwargs(objective: Any) -> Any:
+def _objective(self: Any, objective: Any, trial: Any) -> float:
     """
     The sampled ``policy_kwargs`` merged into the YAML's (RL Zoo replaces them); the sampler also
     learns the budget (F and N ranges scale with it) and the keys pinned with ``-params``.
     """
+    from sb3_speq.zoo import hyperparams_opt
 
-    @functools.wraps(objective)
-    def wrapper(self: Any, trial: Any) -> float:
-        if self.algo not in ZOO_ALGOS:
-            return objective(self, trial)
-        from sb3_speq.zoo import hyperparams_opt
-
-        configured = dict(self._hyperparams.get("policy_kwargs") or {})
-        custom = dict(self.custom_hyperparams or {})
-        pinned = set(custom)
-        if "dropout_rate" in (custom.get("policy_kwargs") or {}):  # a dict, or the string RL Zoo evaluates later
-            pinned.add("dropout_rate")
-        token = hyperparams_opt.BASE_POLICY_KWARGS.set(configured)
-        experiment = hyperparams_opt.EXPERIMENT.set(
-            {
-                "n_timesteps": int(self.n_timesteps),
-                "learning_starts": int(self._hyperparams.get("learning_starts", 5_000)),
-                "stabilization_freq": self._hyperparams.get("stabilization_freq"),
-                "early_stopping": _as_dict(self._hyperparams.get("early_stopping")),
-                "pinned": pinned,
-            }
-        )
-        try:
-            return objective(self, trial)
-        finally:
-            hyperparams_opt.EXPERIMENT.reset(experiment)
-            hyperparams_opt.BASE_POLICY_KWARGS.reset(token)
-
-    return wrapper
+    custom, config = dict(self.custom_hyperparams or {}), self._hyperparams
+    pinned = set(custom)
+    if "dropout_rate" in (custom.get("policy_kwargs") or {}):  # a dict, or the string RL Zoo evaluates later
+        pinned.add("dropout_rate")
+    experiment = {"n_timesteps": int(self.n_timesteps), "learning_starts": int(config.get("learning_starts", 5_000)),
+                  "stabilization_freq": config.get("stabilization_freq"),
+                  "early_stopping": _as_dict(config.get("early_stopping")), "pinned": pinned}  # fmt: skip
+    with hyperparams_opt.sampling(dict(config.get("policy_kwargs") or {}), experiment):
+        return objective(self, trial)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import contextvars
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import optuna
@@ -13,6 +15,18 @@ BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.
 #: the experiment of the trial being sampled: ``n_timesteps``, ``learning_starts``, the configured
 #: ``early_stopping`` and the keys the user pinned with ``-params`` (set around RL Zoo's objective)
 EXPERIMENT: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("EXPERIMENT", default=None)
+
+
+@contextmanager
+def sampling(policy_kwargs: dict[str, Any] | None, experiment: dict[str, Any] | None = None) -> Iterator[None]:
+    """The configured ``policy_kwargs`` and the experiment, set around RL Zoo's objective or a trial's reload."""
+    tokens = BASE_POLICY_KWARGS.set(policy_kwargs), EXPERIMENT.set(experiment)
+    try:
+        yield
+    finally:
+        BASE_POLICY_KWARGS.reset(tokens[0])
+        EXPERIMENT.reset(tokens[1])
+
 
 #: the paper swept F from 5k to 100k and N up to ~100k; these extend below, for short budgets
 STABILIZATION_FREQ_RANGE = (1_000, 50_000)
