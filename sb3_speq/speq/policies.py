@@ -61,20 +61,8 @@ class DropoutEnsembleCritic(BaseModel):
     ``n_critics`` dropout + LayerNorm Q-networks (DroQ, Hiraoka et al. 2022; SPEQ's critics), stored
     stacked (one ``(n_critics, ...)`` tensor per layer, each critic with its own weights and masks)
     and run by :func:`ensemble_forward`. ``forward`` returns one ``(batch, 1)`` tensor per critic,
-    as SB3's ``ContinuousCritic`` does.
-
-    :param observation_space: Observation space
-    :param action_space: Action space
-    :param net_arch: hidden layer sizes of each Q-network
-    :param features_extractor: Network to extract features
-    :param features_dim: Number of features
-    :param activation_fn: Activation function
-    :param normalize_images: Whether to normalize images or not, dividing by 255.0
-    :param n_critics: Number of Q-networks
-    :param share_features_extractor: Whether the features extractor is shared with the actor
-    :param dropout_rate: probability of dropping a hidden unit (0 disables dropout)
-    :param layer_norm: whether to apply LayerNorm after dropout in each hidden layer
-    :param dropout_method: mask sampler, see :func:`sb3_speq.common.dropout.dropout`
+    as SB3's ``ContinuousCritic`` does, whose parameters it takes, plus ``dropout_rate``, ``layer_norm``
+    and ``dropout_method`` (see :class:`SPEQPolicy`).
     """
 
     features_extractor: BaseFeaturesExtractor

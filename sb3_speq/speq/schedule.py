@@ -45,8 +45,7 @@ class StabilizationCallback(BaseCallback):
     authors' code does); a listener anywhere in the callback tree gets each phase once and changes
     nothing about when phases run.
 
-    :param progress_bar: show a progress bar for the updates of each phase (``learn(progress_bar=True)``
-        shows them too)
+    :param progress_bar: show a progress bar over each phase's updates (as ``learn(progress_bar=True)`` does)
     :param verbose: verbosity level (the model's verbosity also prints one line per phase)
     """
 
@@ -60,8 +59,4 @@ class StabilizationCallback(BaseCallback):
         return True
 
     def on_phase_end(self, stats: dict[str, float]) -> None:
-        """
-        Called right after each phase, before the online update of that env step.
-
-        :param stats: what :meth:`SPEQ.stabilize` returned
-        """
+        """Called right after each phase, before that env step's online update, with what :meth:`SPEQ.stabilize` returned."""

@@ -328,12 +328,10 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: the phase's statistics: ``updates`` (fewer than ``n_updates`` when it stopped early),
-            ``seconds``, ``critic_loss_start`` / ``critic_loss_end`` (mean loss of the first and last block
-            of updates), ``compiled``, ``q_bias_before`` / ``q_bias_after`` and their ``normalized_``
-            forms (:func:`sb3_speq.common.diagnostics.q_bias`), ``mc_return``; with ``early_stopping``
-            also ``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``,
-            ``stopped_early`` and ``val_seconds``
+        :return: ``updates`` (fewer than ``n_updates`` if it stopped early), ``seconds``, ``critic_loss_start``
+            and ``_end`` (first and last block's mean), ``compiled``, ``q_bias_before`` and ``_after`` (and
+            ``normalized_``, see :func:`sb3_speq.common.diagnostics.q_bias`), ``mc_return``; with early
+            stopping ``val_first``, ``_best``, ``_last``, ``_best_step``, ``_checks``, ``_seconds``, ``stopped_early``
         """
         check_number("n_updates", n_updates, 0, integer=True)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:

@@ -1,11 +1,7 @@
 """
-What one stabilization phase does (paper, Algorithm 1 with G = N; the authors' ``finetune_offline``):
-``N`` critic updates on the replay buffer as it stands, the actor and alpha frozen, the targets
-Polyak-updated after each. Two paths compute the same update from the same forward pass
-(:func:`~sb3_speq.speq.policies.ensemble_forward`) and loss (:func:`~sb3_speq.speq.losses.critic_loss`),
-with autograd: :func:`reference_update` (SB3's sampler and the online critic update, for every
-buffer and policy) and :class:`FastStabilization` (the same update on a frozen buffer, eager or
-compiled). See docs/speq.md and docs/performance.md.
+What one stabilization phase does (Algorithm 1 with G = N): two paths, :func:`reference_update` (SB3's
+pieces, any buffer) and :class:`FastStabilization` (a frozen buffer, eager or compiled), with one
+forward pass, one loss and autograd's gradient (docs/speq.md, docs/performance.md).
 """
 
 from __future__ import annotations
@@ -137,16 +133,11 @@ def compiled_phase_loss(device: th.device) -> Callable[..., th.Tensor] | None:
 
 class FastStabilization:
     """
-    The fast path: the replay buffer frozen into one device tensor, one gather per mini-batch.
-
-    Each row holds ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]``: ``phi`` the
-    critic's (parameter-free) features, ``mu, sigma`` the frozen actor's Gaussian at ``s'`` and
-    ``c = -sum(log sigma) - A/2 log(2 pi)``. The actor cannot change during a phase, so computing its
-    Gaussian once and drawing fresh noise every update is exact in distribution.
-
-    :param model: the SPEQ model; its buffer, actor and entropy coefficient are read once
-    :param compile: compute the loss with :func:`phase_loss` compiled (eager, with a warning, when
-        compilation fails, e.g. without a C++ compiler)
+    The fast path for ``model``'s phase: the buffer frozen into one device tensor whose rows hold
+    ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]`` (``phi`` the critic's
+    parameter-free features, ``mu, sigma`` the frozen actor's Gaussian, ``c = -sum(log sigma) - A/2 log(2 pi)``:
+    exact in distribution, since the actor cannot change during a phase), one gather per mini-batch,
+    the loss :func:`phase_loss` compiled if ``compile`` (eager, with a warning, if that fails).
     """
 
     def __init__(self, model: SPEQ, compile: bool = False):
