@@ -92,13 +92,7 @@ PRESETS: dict[str, Preset] = {
 }  # fmt: skip
 
 
-def make_model(
-    preset: str,
-    env: GymEnv | str,
-    env_id: str | None = None,
-    scale: float = 1.0,
-    **overrides: Any,
-) -> SAC:
+def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any) -> SAC:
     """
     The model of a preset with the paper's shared settings (5,000 random steps, F = 10k, N = 75k) and
     the environment's target entropy and dropout rate: an SB3 ``SAC`` or a ``SPEQ``.

@@ -365,7 +365,7 @@ def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
     print(
         f"SPEQ stabilization phase {model.n_stabilization_phases}: {done} critic updates in {seconds:.1f} s "
         f"(timestep {model.num_timesteps}, critic loss {stats['critic_loss_start']:.4g} -> {stats['critic_loss_end']:.4g}, "
-        f"Q-bias {stats['q_bias_before']:.4g} -> {stats['q_bias_after']:.4g}" + (", compiled)" if stats["compiled"] else ")"),
+        f"Q-bias {stats['q_bias_before']:.4g} -> {stats['q_bias_after']:.4g}" + (", compiled)" if stats["compiled"] else ")")
     )
     if "val_first" in stats:
         settings, best_step = model.early_stopping, stats["val_best_step"]  # nan: the phase ended within the warm-up
@@ -374,5 +374,5 @@ def record_phase(model: SPEQ, stats: dict[str, float], n_updates: int) -> None:
             f"  validation {settings.metric if settings else ''}: {stats['val_first']:.4g} -> best {stats['val_best']:.4g} "
             f"at update {best_step:.0f} -> {stats['val_last']:.4g}; "
             + (f"stopped early after {done} of {n_updates}" if stats["stopped_early"] else f"ran all {done}")
-            + (", best critics restored" if restored else ""),
+            + (", best critics restored" if restored else "")
         )

@@ -76,10 +76,7 @@ def open_storage(
 
 
 def open_study(
-    storage: optuna.storages.BaseStorage | str,
-    study_name: str,
-    directions: Sequence[str],
-    **kwargs: Any,
+    storage: optuna.storages.BaseStorage | str, study_name: str, directions: Sequence[str], **kwargs: Any
 ) -> optuna.Study:
     """
     Create the study ``study_name`` in ``storage`` (from :func:`open_storage`, or a URL) or load it,
