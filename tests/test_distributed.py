@@ -102,7 +102,8 @@ def test_tune_example_workers_started_at_once_share_the_study(server: dict, tmp_
     assert study.best_trials  # the Pareto front reads back
 
 
-@pytest.mark.parametrize("entry", ["tune_speq", "rl_zoo3"])
+# the same heartbeat code behind both entry points: the literal RL Zoo command in the default run
+@pytest.mark.parametrize("entry", [pytest.param("tune_speq", marks=pytest.mark.slow), "rl_zoo3"])
 def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, entry: str, tmp_path: Path) -> None:
     url = create_database(server, f"killed_{entry}")
     # trials of several seconds, heartbeats every second (SB3_SPEQ_HEARTBEAT_INTERVAL for rl_zoo3): stale after 2 s
