@@ -9,6 +9,11 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 
+def take_rows(array: np.ndarray | dict[str, np.ndarray], part: slice) -> np.ndarray | dict[str, np.ndarray]:
+    """The rows ``part`` of an array, or of every array of a dict (observations of a ``Dict`` space)."""
+    return array[part] if isinstance(array, np.ndarray) else {k: v[part] for k, v in array.items()}
+
+
 def transitions(
     buffer: ReplayBuffer | DictReplayBuffer, pos: np.ndarray, env: np.ndarray, vec_normalize: VecNormalize | None = None
 ) -> dict[str, Any]:

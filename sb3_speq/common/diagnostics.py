@@ -9,7 +9,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.utils import obs_as_tensor
 
-from sb3_speq.common.buffers import transitions
+from sb3_speq.common.buffers import take_rows, transitions
 
 if TYPE_CHECKING:
     from stable_baselines3 import SAC
@@ -69,34 +69,18 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
         return {**nan, "n_states": 0.0}
     row_idx, env_idx, mc = np.concatenate(rows), np.concatenate(envs), np.concatenate(returns)
     data = transitions(buffer, row_idx, env_idx)
-    obs_np, actions = data["obs"], data["actions"]
-    critic = model.critic
-    was_training = critic.training
+    critic, was_training = model.critic, model.critic.training
     critic.set_training_mode(False)
-    q_mean, q_min = [], []
     try:
         with th.no_grad():
-            for begin in range(0, len(row_idx), chunk):
-                stop = begin + chunk
-                obs = obs_np[begin:stop] if not isinstance(obs_np, dict) else {k: v[begin:stop] for k, v in obs_np.items()}
-                q = th.stack(
-                    critic(
-                        obs_as_tensor(obs, model.device),  # type: ignore[arg-type]
-                        th.as_tensor(actions[begin:stop], device=model.device, dtype=th.float32),
-                    )
-                )
-                q_mean.append(q.mean(dim=0).flatten().cpu().numpy())
-                q_min.append(q.min(dim=0).values.flatten().cpu().numpy())
+            parts = [slice(begin, begin + chunk) for begin in range(0, len(row_idx), chunk)]
+            q = th.cat([th.stack(critic(obs_as_tensor(take_rows(data["obs"], part), model.device),  # type: ignore[arg-type]
+                                        th.as_tensor(data["actions"][part], device=model.device, dtype=th.float32)))
+                        for part in parts], dim=1)  # fmt: skip
     finally:
         critic.set_training_mode(was_training)
-    q_mean_all, q_min_all = np.concatenate(q_mean), np.concatenate(q_min)
+    q_mean, q_min = q.mean(dim=0).flatten().cpu().numpy(), q.min(dim=0).values.flatten().cpu().numpy()
     mc_mean = float(mc.mean())
-    bias = float(q_mean_all.mean() - mc_mean)
-    return {
-        "q_mean": float(q_mean_all.mean()),
-        "q_min": float(q_min_all.mean()),
-        "mc_return": mc_mean,
-        "bias": bias,
-        "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan,
-        "n_states": float(len(row_idx)),
-    }
+    bias = float(q_mean.mean() - mc_mean)
+    return {"q_mean": float(q_mean.mean()), "q_min": float(q_min.mean()), "mc_return": mc_mean, "bias": bias,
+            "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan, "n_states": float(len(row_idx))}  # fmt: skip

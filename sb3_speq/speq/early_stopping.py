@@ -18,7 +18,7 @@ import torch as th
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 
-from sb3_speq.common.buffers import transitions
+from sb3_speq.common.buffers import take_rows, transitions
 from sb3_speq.speq import losses
 from sb3_speq.speq.checks import check_choice, check_number
 from sb3_speq.speq.losses import NonFiniteLossError
@@ -82,10 +82,6 @@ class EarlyStopping:
         if "patience" not in value:
             raise ValueError(f"early_stopping needs a patience, got {value!r}")
         return cls(**value)
-
-
-def _rows(array: np.ndarray | dict[str, np.ndarray], part: slice) -> np.ndarray | dict[str, np.ndarray]:
-    return array[part] if isinstance(array, np.ndarray) else {k: v[part] for k, v in array.items()}
 
 
 @dataclass
@@ -158,7 +154,7 @@ class PhaseValidation:
         chunks, device = [], model.device
         for start in range(0, len(rewards), _CHUNK):
             part = slice(start, start + _CHUNK)
-            obs, next_obs = (obs_as_tensor(_rows(array, part), device) for array in (obs_all, next_all))
+            obs, next_obs = (obs_as_tensor(take_rows(array, part), device) for array in (obs_all, next_all))
             # drawn once per phase: the actor is frozen, so every check sees the same actions
             next_actions, next_log_prob = model.actor.action_log_prob(next_obs)
             actions, log_prob = model.actor.action_log_prob(obs)
