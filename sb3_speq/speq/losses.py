@@ -13,11 +13,7 @@ class NonFiniteLossError(RuntimeError):
 
 
 class NonFiniteLoss(Exception):
-    """Raised by an update, before its optimizer step, when its loss is NaN or infinite."""
-
-    def __init__(self, value: float):
-        super().__init__(value)
-        self.value = value
+    """Raised by an update, before its optimizer step, when its loss (``args[0]``) is NaN or infinite."""
 
 
 def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th.Tensor | None:

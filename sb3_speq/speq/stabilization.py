@@ -325,7 +325,7 @@ class Phase:
                     else:
                         values[i] = reference_update(model, check_finite, model.stabilization_updates, positions)
                 except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
-                    raise self._error(error.value, self.done + i) from None
+                    raise self._error(error.args[0], self.done + i) from None
                 if model.stabilization_updates != "actor":  # counted as applied: an interrupted phase counts what it did
                     model.critic_updates_stabilization += 1
             block_losses = values[:block].cpu().numpy()
