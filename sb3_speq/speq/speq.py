@@ -397,8 +397,9 @@ class SPEQ(SAC):
         progress_bar: bool = False,
     ) -> SelfSPEQ:
         if reset_num_timesteps:
-            # a new run counts from step 0; the phases owed when the last one stopped (RL Zoo's -i resets) run first
-            self.n_scheduled_phases = -self.pending_stabilization_phases
+            # a new run counts from step 0 (as SB3 is about to); the phases owed when the last one stopped
+            # (RL Zoo's -i resets) run first
+            self.n_scheduled_phases, self.num_timesteps = -self.pending_stabilization_phases, 0
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _sample_action(
