@@ -270,12 +270,17 @@ def report(out: Path) -> None:
     # Scores are normalised per env by the best final mean over systems, for the aggregate
     best = {e: max(np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s]) for s in systems
                    if any(k[1] == e and k[0] == s for k in final)) for e in envs}  # fmt: skip
-    lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(envs)})", ""]
+    # the aggregate compares the systems on the envs where every one of them ran: an env that one system
+    # lacks would give the others a normalised 1.0 of their own
+    compared = [e for e in envs if all(any(k[:2] == (s, e) for k in final) for s in systems)] or envs
+    left_out = f"; left out of the aggregate, not run by every system: {', '.join(sorted(set(envs) - set(compared)))}"
+    lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(compared)}"
+             + (left_out if len(compared) < len(envs) else "") + ")", ""]  # fmt: skip
     lines += ["| system | gradient steps | time (min) | final score mean +- std | normalised IQM [95% CI] | runs |"]
     lines += ["|---|---|---|---|---|---|"]
     summary = {}
     for s in systems:
-        runs = [v for k, v in final.items() if k[0] == s]
+        runs = [v for k, v in final.items() if k[0] == s and k[1] in compared]
         scores = np.array([v["mean_return"] for v in runs])
         normalised = np.array([v["mean_return"] / abs(best[v["env"]]) if best[v["env"]] else 0.0 for v in runs])
         lo, hi = bootstrap_ci(normalised, iqm)

@@ -139,3 +139,16 @@ def test_bad_sets_and_tags_are_refused_before_any_run(tmp_path: Path) -> None:
     error = refused("run", "--systems", "speq", "sac", "--set", "early_stopping=None", "--tag", "t", *out)
     assert "--systems sac" in error and "early_stopping" in error
     assert not (tmp_path / "runs").exists() and not (tmp_path / "checkpoints").exists()
+
+
+def test_the_aggregate_compares_the_systems_on_the_envs_every_one_ran(tmp_path: Path) -> None:
+    # SAC on A and B, SPEQ on A only: B would give SAC a normalised 1.0 that SPEQ cannot have
+    (tmp_path / "runs").mkdir()
+    header = "system,env,seed,scale,budget_of,env_steps,gradient_steps,wall_seconds,mean_return,std_return,phases,resumed_at"
+    for system, env, score in [("sac", "A-v0", 100.0), ("sac", "B-v0", 50.0), ("speq", "A-v0", 200.0)]:
+        row = f"{system},{env},0,1.0,,1000,3000,60.0,{score},0.0,0,"
+        (tmp_path / "runs" / f"{system}__{env}__0.csv").write_text(f"{header}\n{row}\n")
+    table = harness("report", "--out", str(tmp_path)).stdout
+    assert "envs: A-v0; left out of the aggregate, not run by every system: B-v0" in table
+    assert re.search(r"\| sac \| 3,000 \| 1\.0 \| 100\.0 \+- 0\.0 \| 0\.50 \[0\.50, 0\.50\] \| 1 \|", table), table
+    assert re.search(r"\| speq \| 3,000 \| 1\.0 \| 200\.0 \+- 0\.0 \| 1\.00 \[1\.00, 1\.00\] \| 1 \|", table), table
