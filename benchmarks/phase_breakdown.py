@@ -80,7 +80,7 @@ def main() -> None:
 
     run(100, record=False)  # compiles and warms up
     run(args.updates, record=True)
-    fast.close()
+    fast.optimizer.zero_grad(set_to_none=True)  # nothing left attached to the critics
     total = sum(seconds.values())
     kind = "eager" if args.eager else "compiled"
     print(f"{args.problem}-sized ({obs_dim}/{act_dim}), {kind}, {args.threads} threads, dropout {args.dropout}: "

@@ -14,6 +14,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
+from sb3_speq.speq.schedule import phases_due
 from sb3_speq.speq.speq import SPEQ
 
 #: per-environment settings: the MBPO target entropies of the authors' code, and the dropout rates of
@@ -34,11 +35,9 @@ _NO_PHASES = {"stabilization_freq": 0}
 @dataclass(frozen=True)
 class Preset:
     """
-    One system of the paper: its ``name``, a ``description`` in the paper's terms, the ``algo``
-    (``"sac"``: SB3's SAC, ``"speq"``: this package's engine), constructor ``kwargs`` and
-    ``policy_kwargs``; whether it takes the per-environment dropout rate and target entropy of
-    ``ENV_SETTINGS``; an ``exploration_noise`` for ``exploration="mean"``; and ``early_stopping``
-    fields counted in updates at scale 1 (shrunk with ``scale`` like F and N).
+    One system of the paper: ``algo`` ``"sac"`` (SB3's SAC) or ``"speq"`` (this engine), its constructor
+    ``kwargs`` and ``policy_kwargs``, whether it takes ``ENV_SETTINGS``' dropout rate and target entropy, an
+    ``exploration_noise`` for ``exploration="mean"``, and ``early_stopping`` in updates at scale 1.
     """
 
     name: str
@@ -94,8 +93,8 @@ PRESETS: dict[str, Preset] = {
 
 def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any) -> SAC:
     """
-    The model of a preset with the paper's shared settings (5,000 random steps, F = 10k, N = 75k) and
-    the environment's target entropy and dropout rate: an SB3 ``SAC`` or a ``SPEQ``.
+    A preset's SB3 ``SAC`` or ``SPEQ`` with the paper's settings (5,000 random steps, F = 10k, N = 75k, the env's
+    target entropy and dropout rate).
 
     :param preset: a key of :data:`PRESETS`
     :param env: the environment or its id
@@ -152,10 +151,8 @@ class GradientCount:
 
 def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: float = 1.0, **overrides: Any) -> GradientCount:
     """
-    The gradient steps a preset makes in ``env_steps`` without running it (for ``speq_adaptive``, the
-    maximum). The paper's Table 1 counts from the first env step, hence ``learning_starts=0``; with
-    the run's value it matches ``model_gradient_count`` of the finished run. ``scale`` and
-    ``overrides`` as in :func:`make_model`.
+    The gradient steps a preset makes in ``env_steps`` (at most, for ``speq_adaptive``) without running it,
+    counted as Table 1 does from the first env step (``learning_starts=0``); ``scale``, ``overrides``: :func:`make_model`.
     """
     spec = PRESETS[preset]
     kw = {**spec.kwargs, **overrides}
@@ -167,7 +164,7 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     if spec.algo == "speq":
         freq = int(kw.get("stabilization_freq", max(int(10_000 * scale), 1)))
         n_updates = int(kw.get("stabilization_steps", max(int(75_000 * scale), 1)))
-        phases = 0 if freq == 0 else sum(1 for k in range(1, env_steps // freq + 1) if k * freq >= learning_starts)
+        phases = phases_due(env_steps, freq, learning_starts, n_updates)
         mode = kw.get("stabilization_updates", "critic")
         critic_phase = phases * n_updates if mode != "actor" else 0
         actor += phases * n_updates if mode != "critic" else 0

@@ -18,10 +18,6 @@ if TYPE_CHECKING:
 TAIL_WEIGHT = 0.05
 
 
-def _chronological(buffer_size: int, pos: int, full: bool) -> np.ndarray:
-    return np.concatenate([np.arange(pos, buffer_size), np.arange(pos)]) if full else np.arange(pos)
-
-
 def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
     """
     The critics' estimate (dropout off) on the last ``n_episodes`` complete episodes of the replay
@@ -31,10 +27,9 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
     :param model: a SAC or SPEQ model with a replay buffer
     :param n_episodes: episodes (per env, newest first) to use
     :param chunk: states per forward pass
-    :return: ``q_mean`` (mean over critics, then over states), ``q_min`` (minimum over critics),
-        ``mc_return``, ``bias`` (``q_mean - mc_return``), ``normalized_bias`` (``bias / |mc_return|``,
-        as in RedQ's analysis) and ``n_states``; all NaN (``n_states`` 0) when no complete episode
-        is in the buffer or the buffer holds rewards the critics did not learn from (``VecNormalize``)
+    :return: ``q_mean`` (mean over critics and states), ``q_min`` (minimum over critics), ``mc_return``, ``bias``
+        (``q_mean - mc_return``), ``normalized_bias`` (``bias / |mc_return|``, RedQ's) and ``n_states``; all NaN
+        (``n_states`` 0) with no complete episode in the buffer or with ``VecNormalize``
     """
     nan = {"q_mean": math.nan, "q_min": math.nan, "mc_return": math.nan, "bias": math.nan, "normalized_bias": math.nan}
     buffer = model.replay_buffer
@@ -42,10 +37,8 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
         return {**nan, "n_states": 0.0}
     gamma = float(model.gamma)
     margin = math.ceil(math.log(TAIL_WEIGHT) / math.log(gamma)) if 0.0 < gamma < 1.0 else 0
-    order = _chronological(buffer.buffer_size, buffer.pos, buffer.full)
-    rows: list[np.ndarray] = []
-    envs: list[np.ndarray] = []
-    returns: list[np.ndarray] = []
+    order = np.roll(np.arange(buffer.buffer_size), -buffer.pos) if buffer.full else np.arange(buffer.pos)  # oldest first
+    episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # buffer positions, env indices, returns
     for env in range(buffer.n_envs):
         ends = np.flatnonzero(buffer.dones[order, env] > 0)
         # the first episode of a wrapped buffer may have lost its start: it begins after an end
@@ -62,12 +55,10 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
                 discounted[t] = running
             keep = len(idx) - (margin if buffer.timeouts[idx[-1], env] > 0 else 0)
             if keep > 0:
-                rows.append(idx[:keep])
-                envs.append(np.full(keep, env))
-                returns.append(discounted[:keep])
-    if not rows:
+                episodes.append((idx[:keep], np.full(keep, env), discounted[:keep]))
+    if not episodes:
         return {**nan, "n_states": 0.0}
-    row_idx, env_idx, mc = np.concatenate(rows), np.concatenate(envs), np.concatenate(returns)
+    row_idx, env_idx, mc = (np.concatenate(column) for column in zip(*episodes))
     data = transitions(buffer, row_idx, env_idx)
     critic, was_training = model.critic, model.critic.training
     critic.set_training_mode(False)

@@ -1,7 +1,6 @@
 """
-Dropout masks drawn by sampling the dropped positions (partial sums of i.i.d. geometric gaps: the
-same distribution as one Bernoulli draw per element) instead of one random number per element: at
-SPEQ's rates (1e-4 to 1e-1) almost every per-element draw is wasted (docs/performance.md).
+Dropout masks drawn as the dropped positions (i.i.d. geometric gaps: the distribution of one Bernoulli draw per
+element) instead of a random number per element, most of which are wasted at SPEQ's rates (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -40,9 +39,8 @@ def dropped_positions(numel: int, p: float, device: th.device | str = "cpu") -> 
 
 class PositionPool:
     """
-    Dropped positions for ``masks_per_draw`` masks of ``numel`` elements drawn as one Bernoulli process
-    (the same distribution as independent masks): a list pop per mask instead of a dozen small tensor
-    operations on the hot path.
+    Dropped positions of ``masks_per_draw`` masks of ``numel`` elements drawn as one Bernoulli process (the same
+    distribution as independent masks): a list pop per mask on the hot path instead of a dozen tensor operations.
     """
 
     def __init__(self, numel: int, p: float, device: th.device | str = "cpu", masks_per_draw: int = 64):
@@ -67,11 +65,10 @@ class MaskSampler:
     Inverted-dropout masks (0 where a unit is dropped with probability ``p``, ``1 / (1 - p)`` elsewhere).
 
     :param p: drop probability, in [0, 1)
-    :param method: ``"sparse"`` (:func:`dropped_positions`), ``"torch"`` (one Bernoulli draw per
-        element) or ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, torch otherwise (on CUDA
-        the dense sampler is fast and needs no host synchronisation)
-    :param reuse: rewrite one buffer per shape where the dropped positions change instead of a new
-        mask per draw (for a caller done with each mask before the next draw, as a phase update)
+    :param method: ``"sparse"`` (:func:`dropped_positions`), ``"torch"`` (a Bernoulli draw per element) or
+        ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, torch otherwise (on CUDA it needs no host sync)
+    :param reuse: rewrite one buffer per shape where the dropped positions change, not a new mask per draw
+        (for a caller done with each mask before the next draw, as a phase update)
     """
 
     def __init__(self, p: float, method: str = "auto", reuse: bool = False):

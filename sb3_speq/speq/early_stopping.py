@@ -1,15 +1,9 @@
-"""
-Adaptive stabilization (not in the paper, which names "deciding automatically when and for how long
-to stabilize" as future work): a phase stops when a held-out validation metric stops improving.
-The validation set, the metric and the stop rule are described in docs/adaptive.md.
-"""
+"""Adaptive stabilization (not in the paper; docs/adaptive.md): its settings and one phase's validation."""
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
@@ -106,20 +100,8 @@ class PhaseValidation:
     seconds: float = 0.0
     _best_state: list[th.Tensor] | None = None
 
-    @contextmanager
-    def _timed(self) -> Iterator[None]:
-        start = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.seconds += time.perf_counter() - start
-
     def __post_init__(self) -> None:
-        with self._timed():
-            self._draw()
-
-    def _draw(self) -> None:
-        buffer = self.model.replay_buffer
+        start, buffer = time.perf_counter(), self.model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
         filled = buffer.buffer_size if buffer.full else buffer.pos
         drawable = np.arange(filled)
@@ -135,6 +117,7 @@ class PhaseValidation:
         #: positions the phase may train on: the complement of the validation set
         self.train_positions = np.setdiff1d(drawable, self.positions, assume_unique=True)
         self._data = self._gather(buffer)
+        self.seconds += time.perf_counter() - start
 
     @th.no_grad()
     def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
@@ -167,13 +150,10 @@ class PhaseValidation:
     @th.no_grad()
     def metric(self) -> float:
         """The validation metric now, with dropout off in every critic (modes are restored)."""
-        model = self.model
-        critic, target = model.critic, model.critic_target
-        modes = critic.training, target.training
+        critic, target, ent_coef = self.model.critic, self.model.critic_target, self.model.current_ent_coef()
+        modes, total, count = (critic.training, target.training), 0.0, 0
         critic.set_training_mode(False)
         target.set_training_mode(False)
-        ent_coef = model.current_ent_coef()
-        total, count = 0.0, 0
         try:
             for chunk in self._data:
                 n = chunk["rewards"].shape[0]  # type: ignore[union-attr]
@@ -194,8 +174,7 @@ class PhaseValidation:
 
     def check(self, step: int) -> bool:
         """Record the metric after ``step`` updates of the phase; return whether the phase should stop."""
-        with self._timed():
-            value = self.metric()
+        start, value = time.perf_counter(), self.metric()
         if not math.isfinite(value):
             raise NonFiniteLossError(
                 f"held-out validation {self.settings.metric} is {value} in stabilization phase "
@@ -208,12 +187,11 @@ class PhaseValidation:
         if eligible and (not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best)):
             self.best, self.best_step = value, step
             if s.restore_best:
-                with self._timed():
-                    self._best_state = [p.detach().clone() for p in self._params()]
+                self._best_state = [p.detach().clone() for p in self._params()]
+        self.seconds += time.perf_counter() - start
         if eligible and step - self.best_step >= s.patience and step < self.max_updates:
             self.stop_reason = "plateau"
-            return True
-        return False
+        return self.stop_reason == "plateau"
 
     def _params(self) -> list[th.Tensor]:
         return [*self.model.critic.parameters(), *self.model.critic_target.parameters()]
@@ -221,22 +199,15 @@ class PhaseValidation:
     @th.no_grad()
     def finish(self, step: int) -> None:
         """End of the phase: restore the best critics and targets if asked (and if not the last)."""
-        with self._timed():
-            if self._best_state is not None and self.best_step != step:
-                for param, saved in zip(self._params(), self._best_state):
-                    param.copy_(saved)
-        self._best_state = None
+        start = time.perf_counter()
+        if self._best_state is not None and self.best_step != step:
+            for param, saved in zip(self._params(), self._best_state):
+                param.copy_(saved)
+        self._best_state, self.seconds = None, self.seconds + time.perf_counter() - start
 
     def summary(self) -> dict[str, float]:
         """``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``, ``val_seconds``."""
-        values = [v for _, v in self.curve]
-        nan = math.nan
-        return {
-            "val_first": values[0] if values else nan,
-            "val_best": self.best if math.isfinite(self.best) else nan,
-            "val_last": values[-1] if values else nan,
-            "val_best_step": float(self.best_step) if math.isfinite(self.best) else nan,
-            "val_checks": float(len(values)),
-            "stopped_early": float(self.stop_reason == "plateau"),
-            "val_seconds": self.seconds,
-        }
+        values, found = [v for _, v in self.curve] or [math.nan], math.isfinite(self.best)
+        return {"val_first": values[0], "val_best": self.best if found else math.nan, "val_last": values[-1],
+                "val_best_step": float(self.best_step) if found else math.nan, "val_checks": float(len(self.curve)),
+                "stopped_early": float(self.stop_reason == "plateau"), "val_seconds": self.seconds}  # fmt: skip

@@ -25,13 +25,8 @@ def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th
 
 def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
     """
-    Half the mean squared TD error, summed over critics (SB3 SAC's and the authors' loss). The one
-    definition: every path looks it up here when it runs, so changing it (or assigning another
-    function to ``sb3_speq.speq.losses.critic_loss``) changes them all.
-
-    :param current_q: ``(n_critics, batch, 1)`` online Q-values
-    :param target_q: ``(batch, 1)`` TD targets (no gradient)
-    :return: the loss (0-dim)
+    Half the mean squared TD error of ``(n_critics, batch, 1)`` Q-values against ``(batch, 1)`` targets,
+    summed over critics (SB3 SAC's and the authors' loss); every path looks it up here when it runs.
     """
     return 0.5 * (current_q - target_q).pow(2).mean(dim=(1, 2)).sum()
 

@@ -58,11 +58,8 @@ def ensemble_forward(
 
 class DropoutEnsembleCritic(BaseModel):
     """
-    ``n_critics`` dropout + LayerNorm Q-networks (DroQ, Hiraoka et al. 2022; SPEQ's critics), stored
-    stacked (one ``(n_critics, ...)`` tensor per layer, each critic with its own weights and masks)
-    and run by :func:`ensemble_forward`. ``forward`` returns one ``(batch, 1)`` tensor per critic,
-    as SB3's ``ContinuousCritic`` does, whose parameters it takes, plus ``dropout_rate``, ``layer_norm``
-    and ``dropout_method`` (see :class:`SPEQPolicy`).
+    ``n_critics`` dropout + LayerNorm Q-networks (DroQ; SPEQ's critics) stacked in one tensor per layer and run
+    by :func:`ensemble_forward`; SB3's ``ContinuousCritic`` interface and parameters, plus :class:`SPEQPolicy`'s.
     """
 
     features_extractor: BaseFeaturesExtractor
@@ -90,10 +87,7 @@ class DropoutEnsembleCritic(BaseModel):
         self.activation = activation_fn()
         self._sampler = MaskSampler(dropout_rate, dropout_method)  # randomness, not state: never saved
         sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
-        self.weights = nn.ParameterList()
-        self.biases = nn.ParameterList()
-        self.ln_weights = nn.ParameterList()
-        self.ln_biases = nn.ParameterList()
+        self.weights, self.biases, self.ln_weights, self.ln_biases = (nn.ParameterList() for _ in range(4))
         for idx, (n_in, n_out) in enumerate(itertools.pairwise(sizes)):
             # nn.Linear's default initialisation, drawn independently for each critic
             bound = 1.0 / math.sqrt(n_in)

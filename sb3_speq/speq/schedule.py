@@ -13,10 +13,8 @@ if TYPE_CHECKING:
 
 def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: int = 1) -> int:
     """
-    The phases owed after ``num_timesteps`` env steps (summed over envs): one per multiple ``k F`` of
-    ``freq`` with ``learning_starts <= k F <= num_timesteps``, none when F or N (``n_updates``) is 0.
-    A function of what is saved with the model, so a model saved at any moment resumes to the phases
-    of the uninterrupted run.
+    The phases owed after ``num_timesteps`` env steps (summed over envs): one per multiple ``k F`` of ``freq``
+    with ``learning_starts <= k F <= num_timesteps``, none when F or N is 0. Saved state only: a model resumes exactly.
     """
     if freq <= 0 or n_updates <= 0 or num_timesteps < max(learning_starts, freq):
         return 0
@@ -39,11 +37,8 @@ def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
 
 class StabilizationCallback(BaseCallback):
     """
-    Hears about each stabilization phase that ``learn()`` runs: override :meth:`on_phase_end` to
-    evaluate, log or checkpoint the model as each phase left it. The model runs the schedule
-    (:func:`phases_due`; after a step's transition is stored, before its online update, as the
-    authors' code does); a listener anywhere in the callback tree gets each phase once and changes
-    nothing about when phases run.
+    Hears about each stabilization phase that ``learn()`` runs (override :meth:`on_phase_end`), from anywhere
+    in the callback tree; the model runs the schedule, after a step's transition is stored and before its update.
 
     :param progress_bar: show a progress bar over each phase's updates (as ``learn(progress_bar=True)`` does)
     :param verbose: verbosity level (the model's verbosity also prints one line per phase)

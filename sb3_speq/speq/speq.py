@@ -38,6 +38,9 @@ CHOICES: dict[str, tuple[Any, ...]] = {
     "stabilization_updates": ("critic", "critic_actor", "actor"), "actor_q_reduction": ("mean", "min"),
     "exploration": ("sample", "mean"),
 }  # fmt: skip
+#: the counters logged under ``speq/`` after each rollout and phase
+COUNTERS = ("total_gradient_steps", "n_stabilization_phases", "critic_updates_online", "critic_updates_stabilization",
+            "actor_updates")  # fmt: skip
 
 
 def check_settings(values: dict[str, Any]) -> None:
@@ -220,10 +223,7 @@ class SPEQ(SAC):
 
     @property
     def total_gradient_steps(self) -> int:
-        """
-        Gradient steps as the paper's Table 1 counts them: ``n_critics`` per critic update, one per
-        actor update (SAC for 300k steps: 0.9M; SPEQ with F = 10k, N = 75k: 5.4M).
-        """
+        """Gradient steps as the paper's Table 1 counts them: ``n_critics`` per critic update, one per actor update."""
         return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
 
     def current_ent_coef(self) -> th.Tensor:
@@ -233,18 +233,12 @@ class SPEQ(SAC):
         return self.ent_coef_tensor
 
     def _record_counters(self) -> None:
-        for prefix in ("train", "speq"):
-            self.logger.record(f"{prefix}/total_gradient_steps", self.total_gradient_steps)
-        self.logger.record("speq/n_stabilization_phases", self.n_stabilization_phases)
-        self.logger.record("speq/critic_updates_online", self.critic_updates_online)
-        self.logger.record("speq/critic_updates_stabilization", self.critic_updates_stabilization)
-        self.logger.record("speq/actor_updates", self.actor_updates)
+        self.logger.record("train/total_gradient_steps", self.total_gradient_steps)
+        for key in COUNTERS:
+            self.logger.record(f"speq/{key}", getattr(self, key))
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-        """
-        Online SAC updates: ``gradient_steps`` batches (the UTD ratio), each used ``sample_reuse`` times
-        (SMR), the actor and alpha every ``policy_delay`` critic updates, targets every ``target_update_interval``.
-        """
+        """Online SAC updates: ``gradient_steps`` batches, each used ``sample_reuse`` times, actor every ``policy_delay``."""
         self.policy.set_training_mode(True)
         self.critic_target.set_training_mode(self.policy.target_dropout)
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
@@ -328,10 +322,7 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: ``updates`` (fewer than ``n_updates`` if it stopped early), ``seconds``, ``critic_loss_start``
-            and ``_end`` (first and last block's mean), ``compiled``, ``q_bias_before`` and ``_after`` (and
-            ``normalized_``, see :func:`sb3_speq.common.diagnostics.q_bias`), ``mc_return``; with early
-            stopping ``val_first``, ``_best``, ``_last``, ``_best_step``, ``_checks``, ``_seconds``, ``stopped_early``
+        :return: the phase's statistics, logged as ``speq/phase_*`` (listed in docs/speq.md)
         """
         check_number("n_updates", n_updates, 0, integer=True)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:

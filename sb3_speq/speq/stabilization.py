@@ -1,8 +1,4 @@
-"""
-What one stabilization phase does (Algorithm 1 with G = N): two paths, :func:`reference_update` (SB3's
-pieces, any buffer) and :class:`FastStabilization` (a frozen buffer, eager or compiled), with one
-forward pass, one loss and autograd's gradient (docs/speq.md, docs/performance.md).
-"""
+"""One stabilization phase (Algorithm 1 with G = N) on SB3's sampler or a frozen buffer (docs/performance.md)."""
 
 from __future__ import annotations
 
@@ -97,12 +93,9 @@ def phase_loss(
     n_layers: int,
 ) -> th.Tensor:
     """
-    The critic loss of one phase update as a pure function (what ``torch.compile`` compiles) of the
-    online and target critics' parameters (in the module's order), ``(batch, width)`` rows of the
-    frozen buffer (columns of ``widths``, see :class:`FastStabilization`), ``(batch, A)`` standard
-    normal noise for the next actions, the dropout masks (``None``: no dropout), alpha (a tensor, so
-    a new value does not recompile), the target critics to take the minimum over (``None``: all)
-    and the linear layers per critic.
+    The critic loss of one phase update as a pure function (what ``torch.compile`` compiles) of both critics'
+    parameters, ``(batch, width)`` rows of the frozen buffer (columns of ``widths``), ``(batch, A)`` noise for
+    the next actions, the dropout masks (``None``: none), alpha (a tensor: no recompile) and RedQ's subset.
     """
     n_critics = params[0].shape[0]
     online_input = rows[:, : widths[0] + widths[1]].expand(n_critics, -1, -1)
@@ -164,10 +157,6 @@ class FastStabilization:
         self.compiled = self.loss_fn is not phase_loss
         self._positions: tuple[np.ndarray, th.Tensor] | None = None
 
-    def close(self) -> None:
-        """End of the phase: nothing is left attached to the modules (call once, also after an error)."""
-        self.optimizer.zero_grad(set_to_none=True)
-
     @th.no_grad()
     def _freeze(self, model: SPEQ, buffer: ReplayBuffer | DictReplayBuffer) -> tuple[th.Tensor, tuple[int, ...]]:
         n = self.upper_bound * self.n_envs
@@ -190,11 +179,8 @@ class FastStabilization:
 
     def sample_indices(self, positions: np.ndarray | None = None) -> th.Tensor:
         """
-        Row indices of one uniform mini-batch, over the whole buffer or the buffer ``positions`` given.
-
-        On CPU they come from numpy's global generator exactly as SB3's ``ReplayBuffer.sample`` draws
-        them (transition, then env), so both paths see the same batches for a seed; on GPU they are
-        drawn on the device, which keeps the loop free of copies.
+        Row indices of one uniform mini-batch over the buffer (or its ``positions``): on CPU drawn as SB3's
+        ``ReplayBuffer.sample`` draws them (the same batches for a seed), on GPU on the device.
         """
         if self.device.type == "cpu":
             batch_inds = np.random.randint(0, self.upper_bound if positions is None else len(positions), size=self.batch_size)
@@ -211,11 +197,7 @@ class FastStabilization:
         return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
 
     def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
-        """
-        One critic update on the frozen buffer's rows ``indices``, the computation of
-        :func:`reference_update`; returns the loss, on the device. ``check_finite`` as there (it
-        synchronises with the device, so on GPU the phase checks per block instead).
-        """
+        """One critic update on the frozen buffer's rows ``indices`` (:func:`reference_update`'s); returns the loss."""
         rows = self.table.index_select(0, indices)
         noise = th.randn(self.batch_size, self.action_dim, device=self.device)
         subset = target_subset(self.critic.n_critics, self.n_target, self.device)
@@ -267,12 +249,9 @@ class Phase:
 
     def run(self) -> dict[str, float]:
         """Run the phase; return ``updates``, ``seconds``, the losses, the Q-bias and early stopping's figures."""
-        model = self.model
-        bias_before = q_bias(model)
-        start = time.perf_counter()
+        model, bias_before, start, pbar = self.model, q_bias(self.model), time.perf_counter(), None
         fast: FastStabilization | None = None
         validation: PhaseValidation | None = None
-        pbar = None
         try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), the modes are reset below
             model.policy.set_training_mode(True)
             model.critic_target.set_training_mode(model.policy.target_dropout)
@@ -291,8 +270,8 @@ class Phase:
                 validation.finish(self.done)
         finally:
             compiled = fast is not None and fast.compiled  # compilation can fail and fall back
-            if fast is not None:
-                fast.close()
+            if fast is not None:  # nothing left attached to the modules
+                fast.optimizer.zero_grad(set_to_none=True)
             if pbar is not None:
                 pbar.close()
             model.policy.set_training_mode(False)

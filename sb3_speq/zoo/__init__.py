@@ -1,7 +1,6 @@
 """
-RL Baselines3 Zoo integration: ``rl_zoo3 train --algo speq`` and friends. RL Zoo has no plugin
-mechanism, so :func:`register` (run when ``rl_zoo3`` is imported, by the package's ``.pth`` startup
-hook, or by ``sb3-speq-zoo``) adds SPEQ, its sampler and its YAML to RL Zoo's tables (docs/zoo.md).
+RL Baselines3 Zoo integration: :func:`register` (run by the ``.pth`` startup hook when ``rl_zoo3`` is
+imported, or by ``sb3-speq-zoo``) adds SPEQ, its sampler and its YAML to RL Zoo's tables (docs/zoo.md).
 """
 
 from __future__ import annotations
@@ -66,9 +65,8 @@ def _for_speq(original: Any, replacement: Any) -> Any:
 
 def _read_hyperparameters(self: Any, read: Any) -> Any:
     """
-    ``--trial-id``: the trial's parameters over the YAML's, ``-params`` over both, also for trial 0
-    (RL Zoo tests ``and self.trial_id``), with the sampled fields merged into the YAML's
-    ``policy_kwargs`` and ``early_stopping`` (RL Zoo would replace them, losing e.g. ``net_arch``).
+    ``--trial-id`` (trial 0 too): the trial's parameters over the YAML's, merged into its ``policy_kwargs`` and
+    ``early_stopping`` (RL Zoo replaces them, losing e.g. ``net_arch``), and ``-params`` over both.
     """
     from collections import OrderedDict
 
@@ -94,10 +92,7 @@ def _read_hyperparameters(self: Any, read: Any) -> Any:
 
 
 def _optimize(self: Any, optimize: Any) -> Any:
-    """
-    A database ``--storage`` through :func:`~sb3_speq.zoo.storage.open_storage` and :func:`~sb3_speq.zoo.storage.open_study`,
-    with a heartbeat of ``SB3_SPEQ_HEARTBEAT_INTERVAL`` seconds (0: off).
-    """
+    """A database ``--storage`` through :mod:`sb3_speq.zoo.storage`, heartbeats every ``SB3_SPEQ_HEARTBEAT_INTERVAL`` s."""
     if self.storage is None or self.storage.endswith(".log"):
         return optimize(self)
     import optuna
@@ -128,10 +123,7 @@ def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
 
 
 def _objective(self: Any, objective: Any, trial: Any) -> float:
-    """
-    The sampled ``policy_kwargs`` merged into the YAML's (RL Zoo replaces them); the sampler also
-    learns the budget (F and N ranges scale with it) and the keys pinned with ``-params``.
-    """
+    """The sampler learns the YAML's ``policy_kwargs`` (merged, not replaced), the budget and the ``-params`` keys."""
     from sb3_speq.zoo import hyperparams_opt
 
     custom, config = dict(self.custom_hyperparams or {}), self._hyperparams

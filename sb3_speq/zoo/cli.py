@@ -17,7 +17,3 @@ def main() -> None:
     from rl_zoo3.cli import main as zoo_main
 
     zoo_main()
-
-
-if __name__ == "__main__":
-    main()

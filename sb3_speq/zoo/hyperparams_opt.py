@@ -12,8 +12,7 @@ import optuna
 
 #: the configured ``policy_kwargs`` of the trial being sampled (set around RL Zoo's objective)
 BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("BASE_POLICY_KWARGS", default=None)
-#: the experiment of the trial being sampled: ``n_timesteps``, ``learning_starts``, the configured
-#: ``early_stopping`` and the keys the user pinned with ``-params`` (set around RL Zoo's objective)
+#: the trial's ``n_timesteps``, ``learning_starts``, ``early_stopping`` and the keys pinned with ``-params``
 EXPERIMENT: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("EXPERIMENT", default=None)
 
 
@@ -41,9 +40,8 @@ MIN_DELTA_RANGE = (0.0, 0.05)
 
 def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, int], tuple[int, int]]:
     """
-    The ``(F_low, F_high), (N_low, N_high)`` searched for ``n_timesteps`` env steps (``None``: unscaled):
-    F up to half the budget (two phases per trial), both shrunk by the same factor below 100k (the
-    paper's ratio of phase updates to env steps stays inside), F >= ``n_envs``.
+    ``(F_low, F_high), (N_low, N_high)`` for ``n_timesteps`` env steps (``None``: unscaled): F up to half the budget,
+    F >= ``n_envs``, both shrunk by the same factor below 100k (the paper's ratio of N to F stays inside).
     """
     (f_low, f_high), (n_low, n_high) = STABILIZATION_FREQ_RANGE, STABILIZATION_STEPS_RANGE
     if n_timesteps is None or n_timesteps <= 0:
@@ -56,23 +54,17 @@ def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, i
 
 def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
-    SPEQ keyword arguments for an Optuna trial (RL Zoo's ``HYPERPARAMS_SAMPLER`` signature): F, N,
-    dropout, learning rate and batch size, and with ``early_stopping`` configured its ``patience`` and
-    ``min_delta`` (trial parameters ``early_stopping.<field>``). Keys pinned with ``-params`` are not sampled.
+    SPEQ arguments for an Optuna trial (RL Zoo's ``HYPERPARAMS_SAMPLER``): F, N, dropout, learning rate, batch size
+    and, with ``early_stopping`` configured, ``early_stopping.patience`` and ``.min_delta``; not the ``-params`` keys.
     """
     experiment = EXPERIMENT.get() or {}
     pinned: set[str] = set(experiment.get("pinned", ()))
     n_timesteps = experiment.get("n_timesteps")
     freq_range, steps_range = phase_ranges(n_timesteps, n_envs)
-    params: dict[str, Any] = {}
-    if "stabilization_freq" not in pinned:
-        params["stabilization_freq"] = trial.suggest_int("stabilization_freq", *freq_range, log=True)
-    if "stabilization_steps" not in pinned:
-        params["stabilization_steps"] = trial.suggest_int("stabilization_steps", *steps_range, log=True)
-    if "dropout_rate" not in pinned:
-        params["dropout_rate"] = trial.suggest_float("dropout_rate", *DROPOUT_RATE_RANGE, log=True)
-    if "learning_rate" not in pinned:
-        params["learning_rate"] = trial.suggest_float("learning_rate", *LEARNING_RATE_RANGE, log=True)
+    ints = {"stabilization_freq": freq_range, "stabilization_steps": steps_range}
+    floats = {"dropout_rate": DROPOUT_RATE_RANGE, "learning_rate": LEARNING_RATE_RANGE}
+    params: dict[str, Any] = {k: trial.suggest_int(k, *r, log=True) for k, r in ints.items() if k not in pinned}
+    params.update({k: trial.suggest_float(k, *r, log=True) for k, r in floats.items() if k not in pinned})
     if "batch_size" not in pinned:
         params["batch_size"] = trial.suggest_categorical("batch_size", BATCH_SIZES)
     if experiment.get("early_stopping") is not None and "early_stopping" not in pinned:  # adaptive phases

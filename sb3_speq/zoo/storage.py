@@ -1,7 +1,4 @@
-"""
-Optuna storage for tuning across machines: one study in a database filled by many workers, with
-heartbeats so that a killed worker's trial fails and is retried (docs/zoo.md).
-"""
+"""Optuna storage for tuning across machines: one study in a database, many workers, heartbeats (docs/zoo.md)."""
 
 from __future__ import annotations
 
@@ -29,9 +26,8 @@ def open_storage(
     max_retry: int | None = MAX_RETRY,
 ) -> optuna.storages.BaseStorage:
     """
-    An Optuna storage for ``url``: the server reached once first (a :class:`StorageError` when the
-    URL does not parse, the server is down or the credentials are wrong), the tables created safely
-    by workers that start at once, and heartbeats on (a stale trial fails and is tried again).
+    An Optuna storage for ``url``, its server reached first (:class:`StorageError` if not), its tables created
+    safely by workers that start at once, with heartbeats (a stale trial fails and is tried again).
 
     :param url: a SQLAlchemy URL (``postgresql+psycopg://user:password@host:port/db``) or a journal ``.log`` path
     :param heartbeat_interval: seconds between heartbeats (``None``: no heartbeat)
@@ -51,8 +47,7 @@ def open_storage(
     except (ArgumentError, NoSuchModuleError, ValueError) as error:
         raise StorageError(f"storage: {url!r} is not a database URL ({error})") from None
     try:
-        with engine.connect():
-            pass
+        engine.connect().close()
     except DBAPIError as error:
         message = str(error.orig).strip().splitlines()[0] if error.orig is not None else str(error)
         if "password" in message or "authentication" in message:
@@ -79,9 +74,8 @@ def open_study(
     storage: optuna.storages.BaseStorage | str, study_name: str, directions: Sequence[str], **kwargs: Any
 ) -> optuna.Study:
     """
-    Create the study ``study_name`` in ``storage`` (from :func:`open_storage`, or a URL) or load it,
-    and refuse one that exists with other ``directions`` (left unchanged); ``kwargs`` go to
-    ``optuna.create_study``.
+    Create or load the study ``study_name`` in ``storage`` (from :func:`open_storage`, or a URL); refuse one
+    that exists with other ``directions`` (left unchanged). ``kwargs`` go to ``optuna.create_study``.
     """
     if isinstance(storage, str):
         storage = open_storage(storage)
@@ -96,9 +90,5 @@ def open_study(
             f"study {study_name!r} exists with directions {have}, not {list(directions)}: choose another study name"
         )
     return optuna.study.create_study(  # not optuna.create_study, which RL Zoo's wrapper replaces
-        storage=storage,
-        study_name=study_name,
-        directions=list(directions),  # type: ignore[arg-type]
-        load_if_exists=True,
-        **kwargs,
+        storage=storage, study_name=study_name, directions=wanted, load_if_exists=True, **kwargs
     )
