@@ -1,7 +1,4 @@
-"""
-Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's knobs), and the
-gradient steps each one makes: ``make_model("droq", "Hopper-v5", seed=0)``, ``dry_count("speq", 300_000)``.
-"""
+"""Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's), and the gradient steps it makes."""
 
 from __future__ import annotations
 

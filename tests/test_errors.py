@@ -22,7 +22,10 @@ from tests.conftest import tiny_kwargs
         ({"stabilization_impl": "turbo"}, r"stabilization_impl must be one of \('fast', 'reference'\), got 'turbo'"),
         ({"actor_q_reduction": "max"}, r"actor_q_reduction must be one of \('mean', 'min'\), got 'max'"),
         ({"policy_delay": 0}, r"policy_delay must be an integer >= 1, got 0"),
-        ({"n_target_critics": 3}, r"n_target_critics must be <= policy_kwargs\['n_critics'\] \(2\), got 3"),
+        (
+            {"n_target_critics": 3},
+            r"n_target_critics \(at most policy_kwargs\['n_critics'\]\) must be an integer in \[1, 2\], got 3",
+        ),
         ({"tau": -0.5}, r"tau must be a number in \[0, 1\], got -0.5"),
         (
             {"stabilization_freq": 4, "train_freq": 5},

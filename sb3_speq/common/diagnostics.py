@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import TYPE_CHECKING
 
@@ -48,11 +49,8 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
         for start, end in list(zip(starts, ends))[-n_episodes:]:
             idx = order[start : end + 1]
             rewards = buffer.rewards[idx, env].astype(np.float64)
-            discounted = np.empty_like(rewards)
-            running = 0.0
-            for t in range(len(rewards) - 1, -1, -1):
-                running = rewards[t] + gamma * running
-                discounted[t] = running
+            # G_t = r_t + gamma G_(t+1), from the episode's end
+            discounted = np.array(list(itertools.accumulate(rewards[::-1], lambda g, r: r + gamma * g)))[::-1]
             keep = len(idx) - (margin if buffer.timeouts[idx[-1], env] > 0 else 0)
             if keep > 0:
                 episodes.append((idx[:keep], np.full(keep, env), discounted[:keep]))

@@ -2,13 +2,5 @@ from sb3_speq.speq.policies import CnnPolicy, DropoutEnsembleCritic, MlpPolicy, 
 from sb3_speq.speq.schedule import StabilizationCallback
 from sb3_speq.speq.speq import SPEQ, NonFiniteLossError
 
-__all__ = [
-    "SPEQ",
-    "CnnPolicy",
-    "DropoutEnsembleCritic",
-    "MlpPolicy",
-    "MultiInputPolicy",
-    "NonFiniteLossError",
-    "SPEQPolicy",
-    "StabilizationCallback",
-]
+__all__ = ["SPEQ", "CnnPolicy", "DropoutEnsembleCritic", "MlpPolicy", "MultiInputPolicy", "NonFiniteLossError", "SPEQPolicy",
+           "StabilizationCallback"]  # fmt: skip

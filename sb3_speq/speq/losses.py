@@ -34,10 +34,7 @@ def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
 def squashed_sample(
     mean: th.Tensor, std: th.Tensor, log_density_const: th.Tensor, noise: th.Tensor
 ) -> tuple[th.Tensor, th.Tensor]:
-    """
-    ``a = tanh(mean + std * noise)`` and its log-density as SB3's squashed Gaussian computes them;
-    ``log_density_const`` is ``-sum(log std) - A/2 log(2 pi)``. Returns ``(batch, A)`` and ``(batch, 1)``.
-    """
+    """``tanh(mean + std * noise)`` and its log-density, as SB3 computes them; ``log_density_const``: see FastStabilization."""
     actions = th.tanh(mean + std * noise)
     log_prob = (
         log_density_const
@@ -56,9 +53,8 @@ def td_target(
     subset: th.Tensor | None,
 ) -> th.Tensor:
     """
-    The soft TD target ``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))`` from ``(batch, 1)``
-    rewards, discounts ``gamma (1 - d)`` and log-probabilities, ``(n_critics, batch, 1)`` target
-    Q-values and the target critics to take the minimum over (``subset``; ``None``: all).
+    The soft TD target ``r + gamma (1 - d) (min_i Q'_i(s', a') - alpha log pi(a'|s'))``, ``(batch, 1)``, from
+    ``(n_critics, batch, 1)`` target Q-values; ``subset``: the critics to take the minimum over (``None``: all).
     """
     if subset is not None:
         next_q = next_q.index_select(0, subset)

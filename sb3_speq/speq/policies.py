@@ -34,13 +34,11 @@ def ensemble_forward(
     activation: Callable[[th.Tensor], th.Tensor] = F.relu,
 ) -> th.Tensor:
     """
-    The one definition of the critics' forward pass, as a function of their stacked parameters: each
-    hidden layer ``Linear -> Dropout -> LayerNorm -> activation`` (DroQ), the output layer ``Linear``,
-    all ``n`` critics in one batched matmul per layer. The module and the phase (eager or compiled) call it.
+    The one definition of the critics' forward pass (the module's and the phase's): each hidden layer ``Linear ->
+    Dropout -> LayerNorm -> activation`` (DroQ), then ``Linear``, all ``n`` critics in one batched matmul per layer.
 
     :param h: ``(n, batch, in)`` input of each critic
-    :param weights: per layer ``(n, in, out)``, and ``biases``, ``ln_weights``, ``ln_biases`` (empty:
-        no LayerNorm) per layer ``(n, 1, out)``
+    :param weights: per layer ``(n, in, out)``; ``biases``, ``ln_weights``, ``ln_biases`` (empty: no LayerNorm) ``(n, 1, out)``
     :param masks: per hidden layer, ``(n, batch, out)`` inverted-dropout masks (``None``: no dropout)
     :return: ``(n, batch, 1)`` Q-values
     """
@@ -98,10 +96,7 @@ class DropoutEnsembleCritic(BaseModel):
                 self.ln_biases.append(nn.Parameter(th.zeros(n_critics, 1, n_out)))
 
     def dropout_masks(self, batch: int, sampler: MaskSampler | None = None) -> list[th.Tensor] | None:
-        """
-        Fresh inverted-dropout masks for one forward pass, one ``(n_critics, batch, width)`` tensor per
-        hidden layer (``None`` in eval mode or without dropout), from ``sampler`` or the module's own.
-        """
+        """New masks for a forward pass, ``(n_critics, batch, width)`` per hidden layer (``None``: eval mode or dropout 0)."""
         if not self.training or self.dropout_rate == 0.0:
             return None
         if sampler is None:

@@ -51,12 +51,8 @@ def check_settings(values: dict[str, Any]) -> None:
         check_choice(name, values[name], choices)
     check_number("tau", values["tau"], 0.0, 1.0)
     if values["n_target_critics"] is not None:
-        check_number("n_target_critics", values["n_target_critics"], 1, integer=True)
         n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
-        if values["n_target_critics"] > n_critics:
-            raise ValueError(
-                f"n_target_critics must be <= policy_kwargs['n_critics'] ({n_critics}), got {values['n_target_critics']}"
-            )
+        check_number("n_target_critics (at most policy_kwargs['n_critics'])", values["n_target_critics"], 1, n_critics, True)
     if EarlyStopping.parse(values["early_stopping"]) is not None:
         buffer_class = values["replay_buffer_class"] or ReplayBuffer
         if not issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) or buffer_class.__name__ == "HerReplayBuffer":
@@ -122,10 +118,8 @@ class SPEQ(SAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
-        "MlpPolicy": MlpPolicy,
-        "CnnPolicy": CnnPolicy,
-        "MultiInputPolicy": MultiInputPolicy,
-    }
+        "MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy, "MultiInputPolicy": MultiInputPolicy
+    }  # fmt: skip
     policy: SPEQPolicy
     early_stopping: EarlyStopping | None
     #: the StabilizationCallbacks of the current learn(), told about each phase

@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import functools
 import os
+from collections import OrderedDict
+from dataclasses import asdict, is_dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -68,8 +70,6 @@ def _read_hyperparameters(self: Any, read: Any) -> Any:
     ``--trial-id`` (trial 0 too): the trial's parameters over the YAML's, merged into its ``policy_kwargs`` and
     ``early_stopping`` (RL Zoo replaces them, losing e.g. ``net_arch``), and ``-params`` over both.
     """
-    from collections import OrderedDict
-
     from sb3_speq.zoo import hyperparams_opt
 
     trial_id = self.trial_id
@@ -117,8 +117,6 @@ def _optimize(self: Any, optimize: Any) -> Any:
 
 def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
     """The configured early stopping (a YAML mapping, or an ``EarlyStopping`` from ``-params``) as a dict."""
-    from dataclasses import asdict, is_dataclass
-
     return asdict(early_stopping) if is_dataclass(early_stopping) and not isinstance(early_stopping, type) else early_stopping
 
 
