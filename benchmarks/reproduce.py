@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import ast
 import csv
+import itertools
 import json
 import os
 import random
@@ -335,6 +336,7 @@ def report(out: Path) -> None:
             grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
             lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
     lines += phase_table(out)
+    lines += sawtooth_table(main_rows, out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
@@ -438,6 +440,39 @@ def phase_table(out: Path) -> list[str]:
             + (f"{np.mean(updates):,.0f} | {np.sum(updates) / np.sum(phases):,.0f}" if known else "- | -")
             + f" | {np.sum(early)} of {np.sum(phases)} | {np.mean(seconds) / 60:.1f} | {share} |"
         )
+    return lines
+
+
+def sawtooth_table(rows: list[dict], out: Path) -> list[str]:
+    """
+    Hopper's sawtooth, counted: for each phase at step S with a next phase at S + F, whether the return rises
+    from right after the phase to S + F/2 and then falls back by S + F (before the next phase). The runs without
+    phases, over the same windows (from S itself), give how often noise alone does both.
+    """
+    phases = load_phases(out)
+    windows: dict[str, set[tuple[int, int]]] = {}
+    for (_, env, _), run in phases.items():
+        steps = sorted(int(p["env_steps"]) for p in run)
+        windows.setdefault(env, set()).update(itertools.pairwise(steps))
+    evals: dict[tuple[str, str, str], dict[int, float]] = {}
+    for r in rows:  # the first evaluation at a step is the one before its phase
+        evals.setdefault((r["system"], r["env"], str(r["seed"])), {}).setdefault(r["env_steps"], r["mean_return"])
+    counts: dict[tuple[str, str], list[int]] = {}
+    for key, at in evals.items():
+        after = {int(p["env_steps"]): p["return_after"] for p in phases.get(key, [])}
+        for start, end in sorted(windows.get(key[1], ())):
+            middle, base = (start + end) // 2, after.get(start) if after else at.get(start)
+            if base is None or middle not in at or end not in at:
+                continue
+            rises = at[middle] > base
+            count = counts.setdefault((key[1], key[0]), [0, 0, 0])
+            count[0], count[1], count[2] = count[0] + 1, count[1] + rises, count[2] + (rises and at[end] < at[middle])
+    if not counts:
+        return []
+    lines = ["", "Hopper's sawtooth, per env (phase at S, next at S + F; without phases: the same windows from S):", ""]
+    lines += ["| env | system | windows | rises by S + F/2 | rises, then falls back by S + F |", "|---|---|---|---|---|"]
+    for (env, system), (n, rises, both) in sorted(counts.items()):
+        lines.append(f"| {env} | {system} | {n} | {rises} of {n} | {both} of {n} |")
     return lines
 
 

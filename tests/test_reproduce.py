@@ -152,3 +152,23 @@ def test_the_aggregate_compares_the_systems_on_the_envs_every_one_ran(tmp_path: 
     assert "envs: A-v0; left out of the aggregate, not run by every system: B-v0" in table
     assert re.search(r"\| sac \| 3,000 \| 1\.0 \| 100\.0 \+- 0\.0 \| 0\.50 \[0\.50, 0\.50\] \| 1 \|", table), table
     assert re.search(r"\| speq \| 3,000 \| 1\.0 \| 200\.0 \+- 0\.0 \| 1\.00 \[1\.00, 1\.00\] \| 1 \|", table), table
+
+
+def test_the_sawtooth_is_counted_per_phase_window_against_the_runs_without_phases(tmp_path: Path) -> None:
+    # SPEQ's phases at 10k, 20k, 30k: windows (10k, 20k) and (20k, 30k), from the return right after each phase
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "phases").mkdir()
+    header = "system,env,seed,scale,budget_of,env_steps,gradient_steps,wall_seconds,mean_return,std_return,phases,resumed_at"
+    evaluations = {
+        "speq": [(5, 1), (10, 10), (10, 12), (15, 20), (20, 15), (20, 16), (25, 14), (30, 30), (30, 31)],
+        "sac": [(5, 1), (10, 5), (15, 4), (20, 6), (25, 8), (30, 9)],
+    }
+    for system, points in evaluations.items():
+        rows = [f"{system},A-v0,0,1.0,,{k * 1000},{k * 1000},1.0,{score},0.0,0," for k, score in points]
+        (tmp_path / "runs" / f"{system}__A-v0__0.csv").write_text("\n".join([header, *rows]) + "\n")
+    phases = ["phase,env_steps,return_before,return_after", "1,10000,10,12", "2,20000,15,16", "3,30000,30,31"]
+    (tmp_path / "phases" / "speq__A-v0__0.csv").write_text("\n".join(phases) + "\n")
+    table = harness("report", "--out", str(tmp_path)).stdout
+    # SPEQ: 12 -> 20 rises, then 15 falls back; 16 -> 14 does not rise. SAC: 5 -> 4 no; 6 -> 8 rises, 9 does not fall
+    assert "| A-v0 | speq | 2 | 1 of 2 | 1 of 2 |" in table, table
+    assert "| A-v0 | sac | 2 | 1 of 2 | 0 of 2 |" in table, table
