@@ -15,6 +15,10 @@ the mean over the critics, alpha learned towards the MBPO target entropy, 5,000 
 after storing transition t, if (t + 1) % F == 0, N critic-only updates on uniform batches of the
 whole buffer, then the online update of that step. Adam 3e-4 everywhere, batch 256, gamma 0.99,
 tau 0.005, 2x256 networks.
+
+It saves ``<out>/checkpoints/plain_speq__<env>__<seed>.pt`` at each 5,000-step evaluation and
+writes the CSV so far; run the same command again to continue an interrupted run from there (the
+episode in progress is cut, as the harness does; the CSV's ``resumed_at`` names where).
 """
 
 from __future__ import annotations
@@ -73,6 +77,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=5_000)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", default="benchmarks/results/hopper_100k")
+    parser.add_argument("--no-checkpoint", dest="checkpoint", action="store_false")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
     th.manual_seed(args.seed)
@@ -94,12 +99,12 @@ def main() -> None:
     target_entropy = TARGET_ENTROPY.get(args.env, -float(act_dim))
 
     size = args.steps
-    buf = {k: np.zeros((size, d), np.float32) for k, d in (("o", obs_dim), ("a", act_dim), ("o2", obs_dim))}
-    buf_r, buf_d = np.zeros((size, 1), np.float32), np.zeros((size, 1), np.float32)
+    dims = {"o": obs_dim, "a": act_dim, "r": 1, "o2": obs_dim, "d": 1}
+    buf = {k: np.zeros((size, d), np.float32) for k, d in dims.items()}
 
     def sample() -> tuple[th.Tensor, ...]:
         idx = rng.integers(0, n_stored, size=batch)
-        return tuple(th.as_tensor(x[idx]) for x in (buf["o"], buf["a"], buf_r, buf["o2"], buf_d))
+        return tuple(th.as_tensor(x[idx]) for x in buf.values())
 
     def critic_update() -> th.Tensor:
         o, a, r, o2, d = sample()
@@ -132,6 +137,46 @@ def main() -> None:
     rows: list[dict] = []
     updates = {"critic": 0, "actor": 0}
     start = time.perf_counter()
+    name = f"plain_speq__{args.env}__{args.seed}"
+    path, checkpoint = Path(args.out) / "runs" / f"{name}.csv", Path(args.out) / "checkpoints" / f"{name}.pt"
+    nets: dict[str, nn.Module | th.optim.Optimizer] = {
+        "actor": actor,
+        "actor_opt": actor_opt,
+        "critic_opt": critic_opt,
+        "alpha_opt": alpha_opt,
+    }
+    nets |= {f"critic{i}": c for i, c in enumerate(critics)} | {f"target{i}": t for i, t in enumerate(targets)}
+    first, resumed_at, phases = 1, "", 0
+    if args.checkpoint and checkpoint.exists():
+        state = th.load(checkpoint, weights_only=False)
+        for key, module in nets.items():
+            module.load_state_dict(state[key])
+        with th.no_grad():
+            log_alpha.copy_(state["log_alpha"])
+        for key, array in state["buffer"].items():
+            buf[key][: len(array)] = array
+        rng.bit_generator.state = state["numpy_rng"]
+        th.set_rng_state(state["torch_rng"])
+        rows, updates, first, phases = state["rows"], state["updates"], state["t"] + 1, state["phases"]
+        start -= state["elapsed"]
+        resumed_at = f"{state['resumed_at']} {state['t']}".strip()
+        print(f"resumed {name} at {state['t']} env steps", flush=True)
+
+    def save(t: int, phases: int) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        if args.checkpoint and t < args.steps:
+            checkpoint.parent.mkdir(parents=True, exist_ok=True)
+            buffer = {k: v[:t] for k, v in buf.items()}
+            state = {key: module.state_dict() for key, module in nets.items()} | {
+                "log_alpha": log_alpha.detach().clone(), "buffer": buffer, "numpy_rng": rng.bit_generator.state,
+                "torch_rng": th.get_rng_state(), "rows": rows, "updates": updates, "t": t, "phases": phases,
+                "elapsed": time.perf_counter() - start, "resumed_at": resumed_at}  # fmt: skip
+            th.save(state, checkpoint.with_suffix(".tmp"))
+            checkpoint.with_suffix(".tmp").replace(checkpoint)
 
     def evaluate(t: int, phases: int) -> None:
         returns = []
@@ -147,11 +192,13 @@ def main() -> None:
         rows.append({"system": "plain_speq", "env": args.env, "seed": args.seed, "scale": 1.0, "budget_of": "",
                      "env_steps": t, "gradient_steps": 2 * updates["critic"] + updates["actor"],
                      "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(np.mean(returns)), 2),
-                     "std_return": round(float(np.std(returns)), 2), "phases": phases})  # fmt: skip
+                     "std_return": round(float(np.std(returns)), 2), "phases": phases, "resumed_at": resumed_at})  # fmt: skip
+        print(f"{name}: {t} env steps, {phases} phases, return {rows[-1]['mean_return']}, "
+              f"{rows[-1]['wall_seconds']:.0f} s", flush=True)  # fmt: skip
 
-    obs, _ = env.reset(seed=args.seed)
-    n_stored, phases = 0, 0  # transitions in the buffer, phases run
-    for t in range(1, args.steps + 1):
+    obs, _ = env.reset(seed=args.seed if first == 1 else int(rng.integers(2**31)))
+    n_stored = first - 1  # transitions in the buffer
+    for t in range(first, args.steps + 1):
         if t <= args.random_steps:
             action = rng.uniform(-1, 1, act_dim).astype(np.float32)
         else:
@@ -160,7 +207,7 @@ def main() -> None:
         next_obs, reward, term, trunc, _ = env.step(action * high)
         i = t - 1
         buf["o"][i], buf["a"][i], buf["o2"][i] = obs, action, next_obs
-        buf_r[i], buf_d[i] = reward, float(term)
+        buf["r"][i], buf["d"][i] = reward, float(term)
         n_stored = t
         obs = next_obs
         if term or trunc:
@@ -177,13 +224,11 @@ def main() -> None:
             actor_update(critic_update())
             updates["critic"] += 1
             updates["actor"] += 1
+        if t % args.eval_every == 0 and t < args.steps:
+            save(t, phases)  # after this step's updates: a resumed run starts at step t + 1
     evaluate(args.steps, phases)
-    path = Path(args.out) / "runs" / f"plain_speq__{args.env}__{args.seed}.csv"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    save(args.steps, phases)
+    checkpoint.unlink(missing_ok=True)
     print(f"wrote {path}: return {rows[-1]['mean_return']} after {args.steps} steps in {rows[-1]['wall_seconds']} s")
 
 
