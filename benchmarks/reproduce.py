@@ -19,6 +19,11 @@ then Table 1, the figures and aggregate metrics (IQM with bootstrap confidence i
     python benchmarks/reproduce.py run --systems speq_adaptive --set "early_stopping=dict(min_steps=35000)" \
         --tag warmup35k ...
 
+    # a variant of an environment: gym.make arguments for training and evaluation (here Ant without
+    # the contact forces in its observation, as the paper's Ant-v2 had them: all zero)
+    python benchmarks/reproduce.py run --envs Ant-v5 --systems speq --env-set include_cfrc_ext_in_observation=False \
+        --tag nocfrc ...
+
 ``--scale`` shrinks the random start steps, F, N and the evaluation interval together; ``--steps``
 is the number of env steps itself. Evaluation as in the paper: every 1,000 env steps (scaled), 10
 deterministic episodes on a separate env. Every figure and table is labelled with the scale it ran at.
@@ -108,8 +113,10 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
         return f"skip {name} (done)"
     recorded = run_settings(preset, args)
     scale = args["scale"]
-    model = make_model(preset, env_id, scale=scale, seed=seed, device=args["device"], **overrides)
-    eval_env = gym.make(env_id)
+    env_kwargs = args.get("env_kwargs", {})  # --env-set: the same arguments for training and evaluation
+    env = gym.make(env_id, **env_kwargs) if env_kwargs else env_id
+    model = make_model(preset, env, env_id=env_id, scale=scale, seed=seed, device=args["device"], **overrides)
+    eval_env = gym.make(env_id, **env_kwargs)
     eval_every = args.get("eval_every") or max(int(1_000 * scale), 1)
     budget = None
     if args["budget_of"]:
@@ -562,24 +569,25 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         print(f"wrote {figures / name}")
 
 
-def parse_overrides(pairs: list[str]) -> dict[str, Any]:
+def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
     """
-    ``["key=value", ...]`` to constructor arguments: a value is a Python literal, a ``dict(k=literal, ...)``
-    or a bare word (a string); the keys the harness sets itself are refused.
+    ``["key=value", ...]`` to constructor (``--set``) or ``gym.make`` (``--env-set``) arguments: a value is a
+    Python literal, a ``dict(k=literal, ...)`` or a bare word (a string); the keys the harness sets itself are
+    refused.
     """
     overrides: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or not key.isidentifier():
-            raise SystemExit(f"--set: expected KEY=VALUE with KEY a parameter name, got {pair!r}")
-        if key in HARNESS_KEYS:
+            raise SystemExit(f"{flag}: expected KEY=VALUE with KEY a parameter name, got {pair!r}")
+        if key in HARNESS_KEYS and flag == "--set":
             raise SystemExit(f"--set {key}: the harness sets {key} itself ({HARNESS_KEYS[key]})")
         try:
             overrides[key] = literal(value)
         except (ValueError, SyntaxError):
             if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.-]*", value):
                 raise SystemExit(
-                    f"--set {key}: {value!r} is not a Python literal, a dict(...) of literals or a word"
+                    f"{flag} {key}: {value!r} is not a Python literal, a dict(...) of literals or a word"
                 ) from None
             overrides[key] = value
     return overrides
@@ -602,7 +610,10 @@ def run_name(system: str, env_id: str, seed: int, args: dict) -> str:
 def run_settings(preset: str, args: dict) -> dict[str, Any]:
     """What a run's numbers depend on, recorded beside its CSV and in its checkpoint."""
     keys = ("steps", "scale", "budget_of", "eval_episodes", "eval_every")
-    return {"preset": preset, "overrides": repr(sorted(args.get("overrides", {}).items())), **{k: args[k] for k in keys}}
+    settings = {"preset": preset, "overrides": repr(sorted(args.get("overrides", {}).items())), **{k: args[k] for k in keys}}
+    if args.get("env_kwargs"):  # only when given: runs made before --env-set existed keep their settings
+        settings["env_kwargs"] = repr(sorted(args["env_kwargs"].items()))
+    return settings
 
 
 def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
@@ -610,6 +621,8 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
     Refuse, before any run starts, what would fail or mislead later: a preset that rejects an
     override, and a finished or checkpointed run whose recorded settings differ from these.
     """
+    import gymnasium as gym
+
     from sb3_speq.presets import make_model
 
     for system, env_id in sorted({(s, e) for s, e, _ in jobs}):
@@ -617,6 +630,11 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
             make_model(system, env_id, scale=args["scale"], seed=0, device="cpu", _init_setup_model=False, **args["overrides"])
         except (TypeError, ValueError) as error:
             raise SystemExit(f"--systems {system} --envs {env_id}: {error}") from None
+    for env_id in sorted({e for _, e, _ in jobs}) if args.get("env_kwargs") else []:
+        try:
+            gym.make(env_id, **args["env_kwargs"]).close()
+        except (TypeError, ValueError, gym.error.Error) as error:
+            raise SystemExit(f"--env-set for {env_id}: {error}") from None
     for system, env_id, seed in jobs:
         name, wanted = run_name(system, env_id, seed, args), run_settings(system, args)
         out = Path(args["out"])
@@ -657,7 +675,11 @@ def main() -> None:
         "'early_stopping=dict(min_steps=35000)', merged into the preset's dict); needs --tag; a run resumes or "
         "is skipped only with the settings it was made with",
     )  # fmt: skip
-    run.add_argument("--tag", default="", help="names the --set variant: its runs are <system>+<tag>")
+    run.add_argument(
+        "--env-set", nargs="+", default=[], metavar="KEY=VALUE", dest="env_kwargs",
+        help="gym.make arguments for training and evaluation (e.g. include_cfrc_ext_in_observation=False); needs --tag",
+    )  # fmt: skip
+    run.add_argument("--tag", default="", help="names the --set / --env-set variant: its runs are <system>+<tag>")
     run.add_argument("--out", default="benchmarks/results/reproduce")
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
@@ -671,11 +693,12 @@ def main() -> None:
     unknown = [s for s in args.systems if s not in PRESETS]
     if unknown:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
-    overrides = parse_overrides(args.overrides)
-    if (overrides or args.tag) and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
-        need = "--set needs a --tag" if overrides and not args.tag else "--tag"
+    overrides, env_kwargs = parse_overrides(args.overrides), parse_overrides(args.env_kwargs, "--env-set")
+    if (overrides or env_kwargs or args.tag) and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
+        flag = "--set" if overrides else "--env-set"
+        need = f"{flag} needs a --tag" if (overrides or env_kwargs) and not args.tag else "--tag"
         raise SystemExit(f"{need}: letters, digits, '_', '.' or '-' to name the variant, got {args.tag!r}")
-    settings = vars(args) | {"out": str(out), "overrides": overrides}
+    settings = vars(args) | {"out": str(out), "overrides": overrides, "env_kwargs": env_kwargs}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
     check_jobs(jobs, settings)
     if args.workers <= 1:

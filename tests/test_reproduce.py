@@ -78,6 +78,20 @@ def test_a_variant_of_a_preset(tmp_path: Path) -> None:
     assert result.returncode != 0 and "--set needs a --tag" in result.stderr
 
 
+def test_a_variant_of_an_environment(tmp_path: Path) -> None:
+    # --env-set reaches gym.make for evaluation (and training): 50-step Pendulum episodes can lose
+    # at most 50 x 16.3 = 815, where an untrained policy's 200-step episodes lose about 1,200
+    out = ["--out", str(tmp_path), "--threads", "1"]
+    harness("run", "--systems", "sac", "--env-set", "max_episode_steps=50", "--tag", "short", *COMMON, *out)
+    run = rows(tmp_path / "runs" / "sac+short__Pendulum-v1__0.csv")
+    assert all(-816 < float(r["mean_return"]) < 0 for r in run), [r["mean_return"] for r in run]
+    recorded = json.loads((tmp_path / "runs" / "sac+short__Pendulum-v1__0.json").read_text())
+    assert recorded["env_kwargs"] == "[('max_episode_steps', 50)]"
+    assert "--env-set needs a --tag" in refused("run", "--env-set", "max_episode_steps=50", *COMMON, *out)
+    error = refused("run", "--env-set", "no_such_argument=1", "--tag", "t", *COMMON, *out)
+    assert "--env-set for Pendulum-v1" in error and "no_such_argument" in error
+
+
 def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> None:
     # killed once its first checkpoint is on disk, then run again: the run continues from there and
     # makes every online update and phase of the uninterrupted schedule, none twice
