@@ -17,8 +17,9 @@ whole buffer, then the online update of that step. Adam 3e-4 everywhere, batch 2
 tau 0.005, 2x256 networks.
 
 It saves ``<out>/checkpoints/plain_speq__<env>__<seed>.pt`` at each 5,000-step evaluation and
-writes the CSV so far; run the same command again to continue an interrupted run from there (the
-episode in progress is cut, as the harness does; the CSV's ``resumed_at`` names where).
+writes the CSV so far to ``<out>/partial/``; run the same command again to continue an interrupted
+run from there (the episode in progress is cut, as the harness does; the CSV's ``resumed_at`` names
+where).
 """
 
 from __future__ import annotations
@@ -139,6 +140,7 @@ def main() -> None:
     start = time.perf_counter()
     name = f"plain_speq__{args.env}__{args.seed}"
     path, checkpoint = Path(args.out) / "runs" / f"{name}.csv", Path(args.out) / "checkpoints" / f"{name}.pt"
+    partial = Path(args.out) / "partial" / f"{name}.csv"
     nets: dict[str, nn.Module | th.optim.Optimizer] = {
         "actor": actor,
         "actor_opt": actor_opt,
@@ -163,8 +165,10 @@ def main() -> None:
         print(f"resumed {name} at {state['t']} env steps", flush=True)
 
     def save(t: int, phases: int) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with path.open("w", newline="") as f:
+        # an unfinished run's CSV goes to <out>/partial/, which the harness's report does not read
+        target = path if t >= args.steps else partial
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with target.open("w", newline="") as f:
             writer = csv.DictWriter(f, list(rows[0]))
             writer.writeheader()
             writer.writerows(rows)
@@ -229,6 +233,7 @@ def main() -> None:
     evaluate(args.steps, phases)
     save(args.steps, phases)
     checkpoint.unlink(missing_ok=True)
+    partial.unlink(missing_ok=True)
     print(f"wrote {path}: return {rows[-1]['mean_return']} after {args.steps} steps in {rows[-1]['wall_seconds']} s")
 
 
