@@ -51,7 +51,7 @@ import numpy as np
 HARNESS_KEYS = {"seed": "--seeds", "device": "--device", "env": "--envs", "env_id": "--envs", "scale": "--scale",
                 "preset": "--systems"}  # fmt: skip
 #: the paper's order of systems in tables and legends
-ORDER = ["sac", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
+ORDER = ["sac", "speq_no_phases", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
 FIELDS = [
     "system",
     "env",

@@ -74,6 +74,8 @@ PRESETS: dict[str, Preset] = {
                {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
                _REDQ, env_target_entropy=False, exploration_noise=0.1),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
+        Preset("speq_no_phases", "SPEQ's critics and actor loss at UTD 1, no phases (the control for what phases add)",
+               "speq", _NO_PHASES, env_dropout=True),
         Preset("speq_adaptive", "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
                "speq", env_dropout=True,
                early_stopping={"patience": 10_000, "check_freq": 1_000}),
