@@ -1,81 +1,158 @@
 """
-SPEQ against SB3's SAC on Hopper-v5, wall time per env step, at the paper's ratio of phase updates
-to env steps (N/F = 7.5).
+Minutes per 100k and 300k env steps of SB3 SAC, the no-phase control, SPEQ and DroQ, measured alike:
+one process, one machine, the same threads, each system alone, the presets' settings (the YAML's).
 
-    python benchmarks/end_to_end.py                       # 6,000 steps, F = 2,000, N = 15,000
-    python benchmarks/end_to_end.py --steps 20000 --freq 10000 --n-updates 75000
+    python benchmarks/end_to_end.py --envs Hopper-v5 Walker2d-v5 Ant-v5 Humanoid-v5 --threads 1 \\
+        --out benchmarks/results/minutes_100k
 
-Both runs use the same env, seed, thread settings, networks and ``learning_starts``; the SPEQ run
-reports its online part (wall time minus phase time) separately, so "online no slower than SAC" and
-"whole run at most 2x SAC" can be read off the same table.
+Each system runs a short horizon: ``--random-steps`` random steps, ``--online-steps`` online steps and,
+for SPEQ, one scheduled phase of ``--phase-updates`` updates at its end (compiled, as the paper's
+N = 75,000 phases are), then a second phase with the compiled update warm. What is timed:
+
+- ``t_random``: ms per random env step (env step and buffer write);
+- ``t_online``: ms per online env step (env step, buffer write and the UTD online updates), the median
+  of ``--chunks`` equal chunks' means;
+- ``t_update``: ms per phase update, from the warm phase; ``compile``: the first phase's extra seconds.
+
+The minutes of a run of T env steps with the paper's schedule (5,000 random steps, F = 10,000,
+N = 75,000, so P(100k) = 10 and P(300k) = 30 phases) are then
+
+    minutes(T) = (5,000 t_random + (T - 5,000) t_online + P(T) N t_update) / 60,000 + compile / 60
+
+(``compile`` once per process: only SPEQ). Evaluations are not counted, for any system.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
+import subprocess
 import time
 from pathlib import Path
+from typing import Any
 
-import gymnasium as gym
+import numpy as np
 import torch as th
-from stable_baselines3 import SAC
+from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_speq import SPEQ
+from sb3_speq.presets import make_model
+from sb3_speq.speq.schedule import StabilizationCallback, phases_due
+
+SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
+#: the paper's schedule, which the minutes are scaled to
+RANDOM_STEPS, FREQ, N_UPDATES = 5_000, 10_000, 75_000
+
+
+class StepClock(BaseCallback):
+    """The time of each env step's callback (one per env step with one env) and each phase's seconds."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.times: list[float] = []
+
+    def _on_step(self) -> bool:
+        self.times.append(time.perf_counter())
+        return True
+
+
+class PhaseClock(StabilizationCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.seconds: list[float] = []
+
+    def on_phase_end(self, stats: dict[str, float]) -> None:
+        self.seconds.append(stats["seconds"])
+
+
+def minutes(t: dict[str, float], steps: int) -> float:
+    """The formula of the module docstring."""
+    phases = phases_due(steps, FREQ, RANDOM_STEPS, N_UPDATES) if t["t_update"] > 0 else 0
+    ms = RANDOM_STEPS * t["t_random"] + (steps - RANDOM_STEPS) * t["t_online"] + phases * N_UPDATES * t["t_update"]
+    return ms / 60_000 + t["compile"] / 60
+
+
+def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str, Any]:
+    """One system's short horizon, timed as the module docstring says."""
+    horizon = args.random_steps + args.online_steps
+    kwargs: dict[str, Any] = {"learning_starts": args.random_steps, "seed": 0, "device": args.device}
+    if system == "speq":
+        # compiled as the paper's N = 75,000 phases are ("auto" compiles from 10,000 updates)
+        kwargs.update(stabilization_freq=horizon, stabilization_steps=args.phase_updates, stabilization_compile=True)
+    model = make_model(system, env_id, **kwargs)
+    clock, phases = StepClock(), PhaseClock()
+    start = time.perf_counter()
+    model.learn(horizon, callback=[clock, phases] if system.startswith("speq") else [clock])
+    total = time.perf_counter() - start
+    times = np.array([start, *clock.times])
+    steps = np.diff(times)  # step i: the env step (and the update of step i - 1)
+    t_random = float(steps[1 : args.random_steps].mean())  # the first step holds the env's reset
+    online = steps[args.random_steps + 1 :]  # from the first step whose time holds an update
+    t_online = float(np.median([c.mean() for c in np.array_split(online, args.chunks)]))
+    row: dict[str, Any] = {"system": system, "env": env_id, "t_random": 1e3 * t_random, "t_online": 1e3 * t_online}
+    row.update(t_update=0.0, compile=0.0, horizon_seconds=total)
+    if system == "speq":
+        (first,) = phases.seconds
+        warm = model.stabilize(args.phase_updates)["seconds"]
+        row.update(t_update=1e3 * warm / args.phase_updates, compile=max(first - warm, 0.0))
+    row["minutes_100k"], row["minutes_300k"] = minutes(row, 100_000), minutes(row, 300_000)
+    row["gradient_steps_per_online_step"] = model.gradient_steps
+    return row
+
+
+def machine() -> str:
+    try:
+        lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+        name = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
+    except (OSError, subprocess.CalledProcessError, StopIteration):
+        name = platform.processor() or "unknown CPU"
+    return f"{name}, torch {th.__version__}, {th.get_num_threads()} thread(s)"
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--steps", type=int, default=6_000)
-    parser.add_argument("--learning-starts", type=int, default=1_000)
-    parser.add_argument("--freq", type=int, default=2_000, help="F")
-    parser.add_argument("--n-updates", type=int, default=15_000, help="N (N/F = 7.5 as in the paper)")
-    parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--envs", nargs="+", default=["Hopper-v5"])
+    parser.add_argument("--systems", nargs="+", default=SYSTEMS, choices=SYSTEMS)
+    parser.add_argument("--random-steps", type=int, default=500)
+    parser.add_argument("--online-steps", type=int, default=500)
+    parser.add_argument("--phase-updates", type=int, default=3_000)
+    parser.add_argument("--chunks", type=int, default=10)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--json", default="benchmarks/results/end_to_end.json")
+    parser.add_argument("--out", default="benchmarks/results/minutes")
     args = parser.parse_args()
-    if args.threads > 0:
-        th.set_num_threads(args.threads)
-    common = {"learning_starts": args.learning_starts, "seed": 0, "device": args.device}
-
-    start = time.perf_counter()
-    SAC("MlpPolicy", gym.make(args.env), **common).learn(args.steps)  # type: ignore[arg-type]
-    sac_seconds = time.perf_counter() - start
-
-    phase_seconds = []
-    model = SPEQ("MlpPolicy", gym.make(args.env), stabilization_freq=args.freq, stabilization_steps=args.n_updates, **common)
-    original = model.stabilize
-
-    def timed_stabilize(n_updates: int, progress_bar: bool = False) -> dict[str, float]:
-        stats = original(n_updates, progress_bar=progress_bar)
-        phase_seconds.append(stats["seconds"])
-        return stats
-
-    model.stabilize = timed_stabilize  # type: ignore[method-assign]
-    start = time.perf_counter()
-    model.learn(args.steps)
-    speq_seconds = time.perf_counter() - start
-    online_seconds = speq_seconds - sum(phase_seconds)
-
-    rows = {
-        "sac_ms_per_step": 1e3 * sac_seconds / args.steps,
-        "speq_ms_per_step": 1e3 * speq_seconds / args.steps,
-        "speq_online_ms_per_step": 1e3 * online_seconds / args.steps,
-        "speq_over_sac": speq_seconds / sac_seconds,
-        "speq_online_over_sac": online_seconds / sac_seconds,
-        "phases": len(phase_seconds),
-        "phase_updates_per_s": args.n_updates * len(phase_seconds) / max(sum(phase_seconds), 1e-9),
-    }
-    print(f"{args.env}, {args.steps} env steps, F={args.freq}, N={args.n_updates}, threads={th.get_num_threads()}")
-    print("| run | ms / env step | ratio to SAC |")
-    print("|---|---|---|")
-    print(f"| SB3 SAC | {rows['sac_ms_per_step']:.2f} | 1.00 |")
-    print(f"| SPEQ, whole run | {rows['speq_ms_per_step']:.2f} | {rows['speq_over_sac']:.2f} |")
-    print(f"| SPEQ, online part | {rows['speq_online_ms_per_step']:.2f} | {rows['speq_online_over_sac']:.2f} |")
-    print(f"{rows['phases']} phases at {rows['phase_updates_per_s']:.0f} updates/s")
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.json).write_text(json.dumps({"args": vars(args), **rows}, indent=2))
+    for flag, least in (("random_steps", 2), ("online_steps", 2), ("phase_updates", 1), ("chunks", 1), ("threads", 1)):
+        if getattr(args, flag) < least:
+            parser.error(f"--{flag.replace('_', '-')} must be at least {least}, got {getattr(args, flag)}")
+    if args.online_steps < 2 * args.chunks:
+        parser.error(f"--online-steps must be at least 2 x --chunks ({2 * args.chunks}), got {args.online_steps}")
+    th.set_num_threads(args.threads)
+    rows = []
+    for env_id in args.envs:
+        for system in args.systems:
+            rows.append(time_system(system, env_id, args))
+            print(json.dumps(rows[-1]), flush=True)
+    lines = [
+        f"Measured on {machine()}; horizon {args.random_steps:,} random + {args.online_steps:,} online steps, "
+        f"SPEQ's phases {args.phase_updates:,} updates; minutes scaled to the paper's schedule "
+        f"({RANDOM_STEPS:,} random steps, F = {FREQ:,}, N = {N_UPDATES:,}), evaluations not counted.",
+        "",
+        "| env | system | random ms/step | online ms/step | phase ms/update | compile s | min per 100k | "
+        "min per 300k | 100k / SAC's |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        sac = next((s for s in rows if s["env"] == r["env"] and s["system"] == "sac"), None)
+        ratio = f"{r['minutes_100k'] / sac['minutes_100k']:.2f}" if sac else "-"
+        lines.append(
+            f"| {r['env']} | {r['system']} | {r['t_random']:.3f} | {r['t_online']:.2f} | {r['t_update']:.3f} | "
+            f"{r['compile']:.1f} | {r['minutes_100k']:.1f} | {r['minutes_300k']:.1f} | {ratio} |"
+        )
+    print("\n".join(lines))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "minutes.md").write_text("\n".join(lines) + "\n")
+    (out / "minutes.json").write_text(json.dumps({"args": vars(args), "machine": machine(), "rows": rows}, indent=1))
 
 
 if __name__ == "__main__":
