@@ -41,6 +41,7 @@ import random
 import re
 import shutil
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -68,11 +69,21 @@ FIELDS = [
 ]
 #: updates made, and what early stopping reports (nan for the fields a fixed-N phase does not report)
 EARLY_STOP_FIELDS = ["updates", "stopped_early", "val_best_step", "val_seconds"]
+#: the systems of the paper's claim at equal env steps, in the order of its table
+CLAIM = ["sac", "speq_no_phases", "speq", "droq"]
+#: SPEQ over DroQ in the paper's Table 1 (300k env steps, mean over 4 envs): gradient steps, time, score
+PAPER_RATIOS = (5.4 / 12.3, 462 / 963, 4730 / 4673)
+#: how a run's score is read off its CSV, everywhere
+SCORE_RULE = (
+    "a run's score is its last evaluation, the final model's (10 episodes); 'mean at end' is the mean over "
+    "every evaluation at its last env step (SPEQ: before and after its last phase, the same actor)"
+)
 #: axis labels of the figures, with units
 AXIS_LABELS = {
     "env_steps": "env steps",
     "gradient_steps": "gradient steps (each update of each network counted once)",
     "mean_return": "return (mean of eval episodes)",
+    "minutes": "minutes (measured alike: benchmarks/end_to_end.py)",
 }
 #: one row per stabilization phase of a SPEQ run (``<out>/phases/<name>.csv``)
 PHASE_FIELDS = [
@@ -98,6 +109,7 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
 
     from sb3_speq import SPEQ
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
@@ -116,7 +128,7 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     env_kwargs = args.get("env_kwargs", {})  # --env-set: the same arguments for training and evaluation
     env = gym.make(env_id, **env_kwargs) if env_kwargs else env_id
     model = make_model(preset, env, env_id=env_id, scale=scale, seed=seed, device=args["device"], **overrides)
-    eval_env = gym.make(env_id, **env_kwargs)
+    eval_env = Monitor(gym.make(env_id, **env_kwargs))  # the scores are the episodes' own returns
     eval_every = args.get("eval_every") or max(int(1_000 * scale), 1)
     budget = None
     if args["budget_of"]:
@@ -246,14 +258,128 @@ def iqm(values: np.ndarray) -> float:
     return float(values[lo:hi].mean()) if hi > lo else float(values.mean())
 
 
-def bootstrap_ci(values: np.ndarray, statistic, n_boot: int = 2_000, seed: int = 0) -> tuple[float, float]:  # type: ignore[no-untyped-def]
-    """95% percentile bootstrap confidence interval of ``statistic`` over runs."""
+def bootstrap_ci(
+    groups: list[np.ndarray], statistic: Callable[[np.ndarray], float], n_boot: int = 2_000, seed: int = 0
+) -> tuple[float, float]:
+    """
+    95% percentile bootstrap interval of ``statistic`` over runs, stratified: each resample draws every
+    group's runs (an env's seeds) from that group alone, so that each env keeps its number of runs.
+    """
     rng = np.random.default_rng(seed)
-    stats = [statistic(rng.choice(values, size=len(values), replace=True)) for _ in range(n_boot)]
+    stats = [statistic(np.concatenate([rng.choice(g, size=len(g), replace=True) for g in groups])) for _ in range(n_boot)]
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
-def report(out: Path) -> None:
+def difference_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 2_000, seed: int = 0) -> tuple[float, float]:
+    """95% percentile bootstrap interval of ``mean(a) - mean(b)``, each side's runs resampled on their own."""
+    rng = np.random.default_rng(seed)
+    stats = [rng.choice(a, size=len(a)).mean() - rng.choice(b, size=len(b)).mean() for _ in range(n_boot)]
+    return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
+
+
+def sample_std(values: Any) -> float:
+    """The sample standard deviation (ddof = 1) of every +- here; nan for fewer than two values."""
+    values = np.asarray(values, dtype=float)
+    return float(values.std(ddof=1)) if len(values) > 1 else float("nan")
+
+
+def mean_std(values: Any, digits: int = 1) -> str:
+    """``mean +- sample std``, or the value alone for one run."""
+    if len(values) == 1:
+        return f"{values[0]:,.{digits}f}"
+    return f"{np.mean(values):,.{digits}f} +- {sample_std(values):,.{digits}f}"
+
+
+def final_rows(rows: list[dict]) -> dict[tuple[str, str, int], dict]:
+    """
+    :data:`SCORE_RULE`: per run, its last row (the final model), with ``end_mean``, the mean over every
+    evaluation at the run's last env step, and ``end_evals``, how many there were.
+    """
+    final: dict[tuple[str, str, int], dict] = {}
+    for r in rows:
+        key = (r["system"], r["env"], r["seed"])
+        if key not in final or r["env_steps"] >= final[key]["env_steps"]:  # the last row of a run wins
+            final[key] = r
+    for key, last in final.items():
+        at_end = [r["mean_return"] for r in rows if (r["system"], r["env"], r["seed"]) == key
+                  and r["env_steps"] == last["env_steps"]]  # fmt: skip
+        final[key] = {**last, "end_mean": float(np.mean(at_end)), "end_evals": len(at_end)}
+    return final
+
+
+def load_minutes(path: Path | None) -> dict[tuple[str, str], dict]:
+    """The per-(system, env) timings of ``benchmarks/end_to_end.py`` (its ``minutes.json``)."""
+    if path is None:
+        return {}
+    return {(r["system"], r["env"]): r for r in json.loads(path.read_text())["rows"]}
+
+
+def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
+    """
+    The minutes a row's run took to its env steps and phases at the timings measured alike (end_to_end.py's
+    formula with the run's own scale); nan without a timing for its system and env.
+    """
+    t = timing.get((row["system"].split("+")[0], row["env"]))
+    if t is None:
+        return float("nan")
+    random_steps = max(int(5_000 * row["scale"]), 1)
+    n_updates = max(int(75_000 * row["scale"]), 1)
+    phases = int(row["phases"] or 0)
+    ms = min(row["env_steps"], random_steps) * t["t_random"] + max(row["env_steps"] - random_steps, 0) * t["t_online"]
+    ms += phases * n_updates * t["t_update"]
+    return ms / 60_000 + (t["compile"] / 60 if phases else 0.0)
+
+
+def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | None) -> list[str]:
+    """
+    The paper's claim at equal env steps: SAC, the no-phase control, SPEQ and DroQ per env and over the envs
+    that SPEQ and DroQ both ran, SPEQ's ratios to DroQ beside the paper's, and what the phases and the
+    critics each add (differences of means with bootstrap intervals).
+    """
+    systems = [s for s in CLAIM if any(k[0] == s for k in final)]
+    if "speq" not in systems or len(systems) < 2:
+        return []
+    envs = sorted({k[1] for k in final if k[0] in systems})
+    runs = {(s, e): [v for k, v in final.items() if k[:2] == (s, e)] for s in systems for e in envs}
+    runs = {k: v for k, v in runs.items() if v}
+    source = f"`{minutes_path}`" if minutes_path else "the runs' own wall clocks (shared cores: upper bounds)"
+    lines = ["", f"Against DroQ at equal env steps (score rule and +- as above; minutes: {source}):", ""]
+    lines += ["| env | system | seeds | gradient steps | minutes | score | mean at end |", "|---|---|---|---|---|---|---|"]
+    for (s, e), group in sorted(runs.items(), key=lambda kv: (kv[0][1], CLAIM.index(kv[0][0]))):
+        lines.append(
+            f"| {e} | {s} | {', '.join(str(v['seed']) for v in group)} | "
+            f"{np.mean([v['gradient_steps'] for v in group]):,.0f} | {np.mean([v['minutes'] for v in group]):,.1f} | "
+            f"{mean_std([v['mean_return'] for v in group])} | {mean_std([v['end_mean'] for v in group])} |"
+        )
+    both = [e for e in envs if ("speq", e) in runs and ("droq", e) in runs]
+    if both:
+
+        def per_env(system: str, key: str) -> float:
+            return float(np.mean([np.mean([v[key] for v in runs[(system, e)]]) for e in both]))
+
+        ratios = {key: per_env("speq", key) / per_env("droq", key) for key in ("gradient_steps", "minutes", "mean_return")}
+        lines += ["", f"SPEQ / DroQ over {', '.join(both)} (means of the per-env means):", ""]
+        lines += ["| | gradient steps | minutes | score |", "|---|---|---|---|"]
+        lines.append(
+            f"| the paper (Table 1, 300k, 4 envs) | {PAPER_RATIOS[0]:.2f} | {PAPER_RATIOS[1]:.2f} | {PAPER_RATIOS[2]:.2f} |"
+        )
+        lines.append(f"| measured | {ratios['gradient_steps']:.2f} | {ratios['minutes']:.2f} | {ratios['mean_return']:.2f} |")
+    pairs = [("speq", "speq_no_phases", "phases"), ("speq_no_phases", "sac", "critics"), ("speq", "sac", "both")]
+    differences = []
+    for e in envs:
+        for a, b, what in pairs:
+            if (a, e) in runs and (b, e) in runs:
+                x, y = (np.array([v["mean_return"] for v in runs[(s, e)]]) for s in (a, b))
+                lo, hi = difference_ci(x, y)
+                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | [{lo:,.1f}, {hi:,.1f}] |")
+    if differences:
+        lines += ["", "What the phases and the critics add (difference of mean scores, 95% bootstrap interval, "
+                  "seeds resampled within each system):", ""]  # fmt: skip
+        lines += ["| env | difference | mean | 95% interval |", "|---|---|---|---|", *differences]
+    return lines
+
+
+def report(out: Path, minutes_path: Path | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -263,14 +389,13 @@ def report(out: Path) -> None:
     rows = load(out)
     if not rows:
         raise SystemExit(f"no finished runs under {out / 'runs'}")
+    timing = load_minutes(minutes_path)
+    for r in rows:
+        r["minutes"] = measured_minutes(timing, r) if timing else r["wall_seconds"] / 60
     figures = out / "figures"
     figures.mkdir(parents=True, exist_ok=True)
     main_rows = [r for r in rows if not r["budget_of"]]
-    final: dict[tuple[str, str, int], dict] = {}
-    for r in main_rows:
-        key = (r["system"], r["env"], r["seed"])
-        if key not in final or r["env_steps"] >= final[key]["env_steps"]:  # the last row of a run wins
-            final[key] = r
+    final = final_rows(main_rows)
     systems = sorted({k[0] for k in final}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
     envs = sorted({k[1] for k in final})
     scales = sorted({r["scale"] for r in rows})
@@ -284,33 +409,41 @@ def report(out: Path) -> None:
     left_out = f"; left out of the aggregate, not run by every system: {', '.join(sorted(set(envs) - set(compared)))}"
     lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(compared)}"
              + (left_out if len(compared) < len(envs) else "") + ")", ""]  # fmt: skip
-    lines += ["| system | gradient steps | time (min) | final score mean +- std | normalised IQM [95% CI] | runs |"]
+    minutes_label = "minutes (measured alike)" if timing else "wall minutes"
+    lines += [f"Score: {SCORE_RULE}. +-: the sample std (ddof = 1) over runs. Normalised IQM: the interquartile mean "
+              "of score / the best system's mean on that env, with a 95% bootstrap interval that resamples seeds "
+              "within each env (2,000 resamples).", ""]  # fmt: skip
+    lines += [f"| system | gradient steps | {minutes_label} | final score mean +- std | normalised IQM [95% CI] | runs |"]
     lines += ["|---|---|---|---|---|---|"]
     summary = {}
     for s in systems:
         runs = [v for k, v in final.items() if k[0] == s and k[1] in compared]
         scores = np.array([v["mean_return"] for v in runs])
-        normalised = np.array([v["mean_return"] / abs(best[v["env"]]) if best[v["env"]] else 0.0 for v in runs])
-        lo, hi = bootstrap_ci(normalised, iqm)
+        by_env = [np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e])
+                  for e in compared]  # fmt: skip
+        by_env = [g for g in by_env if len(g)]
+        normalised = np.concatenate(by_env)
+        lo, hi = bootstrap_ci(by_env, iqm)
         summary[s] = {
             "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
-            "minutes": float(np.mean([v["wall_seconds"] for v in runs]) / 60),
-            "score_mean": float(scores.mean()), "score_std": float(scores.std()),
+            "minutes": float(np.mean([v["minutes"] for v in runs])),
+            "score_mean": float(scores.mean()), "score_std": sample_std(scores),
             "iqm": iqm(normalised), "iqm_ci": [lo, hi], "runs": len(runs),
         }  # fmt: skip
         m = summary[s]
         lines.append(
-            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {m['score_mean']:.1f} +- {m['score_std']:.1f} | "
+            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | "
             f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
         )
-    lines += ["", "Per environment (final score mean +- std over seeds):", ""]
+    lines += ["", "Per environment (final score mean +- sample std over seeds; one run: its score):", ""]
     lines += ["| system | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
     for s in systems:
         cells = []
         for e in envs:
             scores = [v["mean_return"] for k, v in final.items() if k[0] == s and k[1] == e]
-            cells.append(f"{np.mean(scores):.1f} +- {np.std(scores):.1f}" if scores else "-")
+            cells.append(f"{mean_std(scores)} ({len(scores)})" if scores else "-")
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += claim_table(final, minutes_path)
     budget_rows = [r for r in rows if r["budget_of"]]
     # the budget's own system, run without a budget, ends exactly on it: it belongs in the comparison
     budgeted = {(r["system"], r["env"]) for r in budget_rows}
@@ -336,7 +469,7 @@ def report(out: Path) -> None:
                 runs = [v for k, v in last.items() if k[0] == s and k[1] == e]
                 if runs:
                     scores = [v["mean_return"] for v in runs]
-                    cells += [f"{np.mean(scores):.1f} +- {np.std(scores):.1f} ({len(runs)})",
+                    cells += [f"{mean_std(scores)} ({len(runs)})",
                               f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]  # fmt: skip
                 else:
                     cells += ["-", "-"]
@@ -364,16 +497,16 @@ def report(out: Path) -> None:
                 n = min(len(run) for run in runs)
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
                 y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-                keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
+                keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis
                 color = f"C{selected.index(s)}"  # one colour per system across panels
                 ax.plot(x[keep], y.mean(0)[keep], label=f"{s} (seeds {', '.join(map(str, seeds))})", color=color)
                 ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
             ax.set_title(e)
-            ax.set_xlabel(AXIS_LABELS[x_key])
+            ax.set_xlabel(AXIS_LABELS[x_key] if x_key != "minutes" or timing else "wall minutes (shared cores)")
             ax.set_ylabel(AXIS_LABELS["mean_return"])
             if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
                 ax.set_xscale("log")
-            else:
+            elif x_key != "minutes":
                 ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
         for ax in axes[0]:
             if ax.lines:
@@ -384,11 +517,12 @@ def report(out: Path) -> None:
         plt.close(fig)
         print(f"wrote {figures / filename}")
 
-    overview(rows, out, plt)
+    overview(rows, out, plt, minutes_label=AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)")
     # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
     main_systems = [s for s in systems if s.split("+")[0] in ORDER]
     curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
     curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
+    curves("minutes", main_systems, "Score against minutes", "score_vs_minutes.png")
     if budget_rows:
         curves("gradient_steps", budget_systems,
                "Figure 3: all systems at SPEQ's gradient budget", "figure3_equal_budget.png", budget=True)  # fmt: skip
@@ -487,43 +621,46 @@ def _label(system: str, budget_of: str) -> str:
     return f"{system} (stopped at {budget_of}'s gradient budget)" if budget_of else system
 
 
-def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyped-def]
+def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # type: ignore[no-untyped-def]
     """
-    One figure per environment: score against env steps and against gradient steps for every
-    system, budget-limited runs included, mean over seeds with a +-1 std band; and, where SPEQ runs
+    One figure per environment: score against env steps, gradient steps and minutes for every system,
+    budget-limited runs included, mean over seeds with a +-1 sample std band; and, where SPEQ runs
     wrote per-phase CSVs, the Q-bias and the return right before and after each phase.
     """
     figures = out / "figures"
+    x_keys = ("env_steps", "gradient_steps", "minutes")
     for env in sorted({r["env"] for r in rows}):
         groups: dict[tuple[str, str], dict[int, list[dict]]] = {}
         for r in rows:
             if r["env"] == env:
                 groups.setdefault((r["system"], r["budget_of"]), {}).setdefault(r["seed"], []).append(r)
         order = sorted(groups, key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[1]))
-        fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-        seeds_text = []
+        fig, axes = plt.subplots(1, len(x_keys), figsize=(15, 4.6))
         for i, key in enumerate(order):
             runs = [sorted(run, key=lambda r: (r["env_steps"], r["gradient_steps"])) for run in groups[key].values()]
             n = min(len(run) for run in runs)
             y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-            for ax, x_key in zip(axes, ("env_steps", "gradient_steps")):
+            label = f"{_label(*key)}, seeds {', '.join(map(str, sorted(groups[key])))}"
+            for ax, x_key in zip(axes, x_keys):
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
-                keep = x > 0 if x_key == "gradient_steps" else np.ones_like(x, dtype=bool)  # log axis
-                mean, std = y.mean(0)[keep], y.std(0)[keep]
-                ax.plot(x[keep], mean, color=f"C{i}", label=_label(*key))
-                ax.fill_between(x[keep], mean - std, mean + std, color=f"C{i}", alpha=0.2)
-            seeds_text.append(f"{_label(*key)}: seeds {', '.join(map(str, sorted(groups[key])))}")
-        axes[0].set_xlabel(AXIS_LABELS["env_steps"])
-        axes[1].set_xlabel(AXIS_LABELS["gradient_steps"])
-        axes[1].set_xscale("log")
-        for ax in axes:
+                keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis
+                mean = y.mean(0)[keep]
+                ax.plot(x[keep], mean, color=f"C{i}", label=label if x_key == "env_steps" else None)
+                if len(runs) > 1:
+                    std = y.std(0, ddof=1)[keep]
+                    ax.fill_between(x[keep], mean - std, mean + std, color=f"C{i}", alpha=0.2)
+        for ax, x_key in zip(axes, x_keys):
+            ax.set_xlabel(minutes_label if x_key == "minutes" else AXIS_LABELS[x_key])
             ax.set_ylabel(AXIS_LABELS["mean_return"])
             ax.grid(alpha=0.3)
-        axes[0].legend(fontsize=8, loc="upper left")
+        axes[1].set_xscale("log")
+        # below the panels, so that no point (Ant's 5k one, say) is hidden
+        fig.legend(loc="lower center", ncol=min(len(order), 3), fontsize=8, frameon=False)
         scale = sorted({r["scale"] for r in rows if r["env"] == env})
-        fig.suptitle(f"{env}, scale {', '.join(map(str, scale))}: mean over seeds, band +-1 std")
-        fig.text(0.01, 0.01, "; ".join(seeds_text), fontsize=7)
-        fig.tight_layout(rect=(0, 0.04, 1, 1))
+        several = any(len(seeds) > 1 for seeds in groups.values())
+        bands = "line: mean over seeds, band: +-1 sample std" if several else "one seed each, no band"
+        fig.suptitle(f"{env}, scale {', '.join(map(str, scale))}: {bands}")
+        fig.tight_layout(rect=(0, 0.06 + 0.03 * ((len(order) - 1) // 3), 1, 1))
         fig.savefig(figures / f"overview_{env}.png", dpi=110)
         plt.close(fig)
         print(f"wrote {figures / f'overview_{env}.png'}")
@@ -544,13 +681,13 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
         for key, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
             bias = np.array([[r[f"q_bias_{key}"] for r in run[:n]] for run in runs])
-            axes[0].errorbar(steps, bias.mean(0), yerr=bias.std(0), marker="o", capsize=3, color=color, label=label)
+            axes[0].errorbar(steps, bias.mean(0), yerr=std_or_none(bias), marker="o", capsize=3, color=color, label=label)
         gaps = np.array([[r["next_steps"] for r in run[:n]] for run in runs], dtype=float)
         after = f"{int(np.nanmax(gaps)):,} env steps after the phase" if np.isfinite(gaps).any() else "after the phase"
         for key, label, color in (("return_before", "at the phase (the actor is frozen in it)", "C0"),
                                   ("return_next", after, "C2")):  # fmt: skip
             ret = np.array([[r[key] for r in run[:n]] for run in runs])
-            axes[1].errorbar(steps, ret.mean(0), yerr=ret.std(0), marker="o", capsize=3, color=color, label=label)
+            axes[1].errorbar(steps, ret.mean(0), yerr=std_or_none(ret), marker="o", capsize=3, color=color, label=label)
         mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
         axes[0].axhline(0.0, color="grey", lw=0.8)
         axes[0].set_ylabel("Q-bias: mean Q(s, a) - discounted MC return")
@@ -561,12 +698,18 @@ def overview(rows: list[dict], out: Path, plt) -> None:  # type: ignore[no-untyp
             ax.set_xlabel("env steps (phase at this step)")
             ax.legend(fontsize=8)
             ax.grid(alpha=0.3)
-        fig.suptitle(f"{system} phases on {env}: mean over {len(runs)} seed(s), bars +-1 std")
+        bars = f"mean over {len(runs)} seeds, bars +-1 sample std" if len(runs) > 1 else "one seed, no bars"
+        fig.suptitle(f"{system} phases on {env}: {bars}")
         fig.tight_layout()
         name = f"phases_{env}.png" if system == "speq" else f"phases_{env}__{system}.png"
         fig.savefig(figures / name, dpi=110)
         plt.close(fig)
         print(f"wrote {figures / name}")
+
+
+def std_or_none(values: np.ndarray) -> np.ndarray | None:
+    """Error bars over seeds (rows): the sample std, none for one seed."""
+    return values.std(0, ddof=1) if len(values) > 1 else None
 
 
 def parse_overrides(pairs: list[str], flag: str = "--set") -> dict[str, Any]:
@@ -616,6 +759,25 @@ def run_settings(preset: str, args: dict) -> dict[str, Any]:
     return settings
 
 
+def settings_changed(recorded: dict[str, Any], wanted: dict[str, Any]) -> dict[str, tuple[Any, Any]]:
+    """
+    The settings that differ, as (recorded, now), over the keys of both; ``overrides`` and ``env_kwargs``
+    compared as values (a dict's keys in another order are the same setting).
+    """
+
+    def value(key: str, settings: dict[str, Any]) -> Any:
+        text = settings.get(key)
+        if key in ("overrides", "env_kwargs") and isinstance(text, str):
+            try:
+                return dict(ast.literal_eval(text))
+            except (ValueError, SyntaxError, TypeError):
+                return text
+        return text
+
+    keys = [*wanted, *(k for k in recorded if k not in wanted)]
+    return {k: (recorded.get(k), wanted.get(k)) for k in keys if value(k, recorded) != value(k, wanted)}
+
+
 def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
     """
     Refuse, before any run starts, what would fail or mislead later: a preset that rejects an
@@ -625,6 +787,11 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
 
     from sb3_speq.presets import make_model
 
+    for env_id in sorted({e for _, e, _ in jobs}):
+        try:
+            gym.spec(env_id)
+        except gym.error.Error as error:
+            raise SystemExit(f"--envs {env_id}: {error}") from None
     for system, env_id in sorted({(s, e) for s, e, _ in jobs}):
         try:  # the constructor's checks, without building the networks
             make_model(system, env_id, scale=args["scale"], seed=0, device="cpu", _init_setup_model=False, **args["overrides"])
@@ -642,8 +809,8 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
             if where.exists():
                 recorded = json.loads(where.read_text())
                 recorded = recorded.get("settings", wanted) if where.name == "state.json" else recorded
-                if recorded != wanted:
-                    changed = {k: (recorded.get(k), v) for k, v in wanted.items() if recorded.get(k) != v}
+                changed = settings_changed(recorded, wanted)
+                if changed:
                     raise SystemExit(
                         f"{name}: {where} was made with other settings (recorded, now): {changed}. "
                         "Give the variant another --tag, or another --out, or delete the old run"
@@ -683,11 +850,30 @@ def main() -> None:
     run.add_argument("--out", default="benchmarks/results/reproduce")
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
+    rep.add_argument(
+        "--minutes", type=Path, default=None,
+        help="minutes.json of benchmarks/end_to_end.py: minutes measured alike for every system (default: the runs' "
+        "own wall clocks)",
+    )  # fmt: skip
     args = parser.parse_args()
     out = Path(args.out)
     if args.command == "report":
-        report(out)
+        if args.minutes is not None and not args.minutes.is_file():
+            parser.error(f"--minutes: no file {args.minutes} (benchmarks/end_to_end.py writes minutes.json)")
+        report(out, args.minutes)
         return
+    counts = {
+        "--steps": args.steps,
+        "--eval-episodes": args.eval_episodes,
+        "--workers": args.workers,
+        "--threads": args.threads,
+        "--eval-every": 1 if args.eval_every is None else args.eval_every,
+    }
+    for flag, value in counts.items():
+        if value < 1:
+            parser.error(f"{flag} must be at least 1, got {value}")
+    if any(seed < 0 for seed in args.seeds):
+        parser.error(f"--seeds must be integers >= 0, got {args.seeds}")
     from sb3_speq.presets import PRESETS
 
     unknown = [s for s in args.systems if s not in PRESETS]

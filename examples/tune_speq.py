@@ -52,6 +52,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.trials < 1:
         parser.error(f"--trials must be >= 1, got {args.trials}")
+    if args.eval_episodes < 1:
+        parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.heartbeat < 0:
+        parser.error(f"--heartbeat must be >= 0 seconds (0: off), got {args.heartbeat}")
+    for flag, (low, high) in (("--freq-range", args.freq_range), ("--steps-range", args.steps_range)):
+        if not 1 <= low <= high:
+            parser.error(f"{flag} must be LOW HIGH with 1 <= LOW <= HIGH (a log-scale range), got {low} {high}")
     if args.steps <= args.learning_starts:
         parser.error(
             f"--steps ({args.steps}) must exceed --learning-starts ({args.learning_starts}): trials would make no update"

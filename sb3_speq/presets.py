@@ -106,6 +106,8 @@ def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale:
     if not 0.0 < scale <= 1.0:
         raise ValueError(f"scale must be in (0, 1], got {scale!r}")
     spec = PRESETS[preset]
+    # the model may write into the dicts it is given (SB3 adds use_sde to policy_kwargs): copy the caller's
+    overrides = {k: dict(v) if isinstance(v, dict) else v for k, v in overrides.items()}
     env_settings = ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {})
     kwargs: dict[str, Any] = {"learning_starts": max(int(5_000 * scale), 1)}
     if "target_entropy" in env_settings and spec.env_target_entropy:

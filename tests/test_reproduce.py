@@ -10,6 +10,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 from sb3_speq.presets import dry_count
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,9 +56,9 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
     assert "At the gradient budget of speq (Figure 3)" in table
     # SPEQ's own run ends on its budget, so it is in the Figure 3 table beside the stopped SAC run
     budget_table = table.split("At the gradient budget of speq")[1].split("Stabilization phases")[0]
-    assert re.search(rf"\| speq \| [-\d.]+ \+- [\d.]+ \(1\) \| 200 \| {speq_budget:,} \|", budget_table), budget_table
+    assert re.search(rf"\| speq \| [-\d.,]+ \(1\) \| 200 \| {speq_budget:,} \|", budget_table), budget_table
     sac_steps = int(budget[-1]["env_steps"])
-    assert re.search(rf"\| sac \| [-\d.]+ \+- [\d.]+ \(1\) \| {sac_steps:,} \|", budget_table), budget_table
+    assert re.search(rf"\| sac \| [-\d.,]+ \(1\) \| {sac_steps:,} \|", budget_table), budget_table
     # the phases table: one run, one phase (at F = 200 env steps) of N = 75,000 x 0.02 updates
     assert "| speq | Pendulum-v1 | 1 | 1.0 | 1,500 | 1,500 | 0 of 1 |" in table, table
     for figure in ("figure1_score_vs_gradient_steps.png", "score_vs_env_steps.png", "figure3_equal_budget.png"):
@@ -164,8 +166,8 @@ def test_the_aggregate_compares_the_systems_on_the_envs_every_one_ran(tmp_path: 
         (tmp_path / "runs" / f"{system}__{env}__0.csv").write_text(f"{header}\n{row}\n")
     table = harness("report", "--out", str(tmp_path)).stdout
     assert "envs: A-v0; left out of the aggregate, not run by every system: B-v0" in table
-    assert re.search(r"\| sac \| 3,000 \| 1\.0 \| 100\.0 \+- 0\.0 \| 0\.50 \[0\.50, 0\.50\] \| 1 \|", table), table
-    assert re.search(r"\| speq \| 3,000 \| 1\.0 \| 200\.0 \+- 0\.0 \| 1\.00 \[1\.00, 1\.00\] \| 1 \|", table), table
+    assert re.search(r"\| sac \| 3,000 \| 1\.0 \| 100\.0 \| 0\.50 \[0\.50, 0\.50\] \| 1 \|", table), table
+    assert re.search(r"\| speq \| 3,000 \| 1\.0 \| 200\.0 \| 1\.00 \[1\.00, 1\.00\] \| 1 \|", table), table
 
 
 def test_the_sawtooth_is_counted_per_phase_window_against_the_runs_without_phases(tmp_path: Path) -> None:
@@ -186,3 +188,65 @@ def test_the_sawtooth_is_counted_per_phase_window_against_the_runs_without_phase
     # SPEQ: 12 -> 20 rises, then 15 falls back; 16 -> 14 does not rise. SAC: 5 -> 4 no; 6 -> 8 rises, 9 does not fall
     assert "| A-v0 | speq | 2 | 1 of 2 | 1 of 2 |" in table, table
     assert "| A-v0 | sac | 2 | 1 of 2 | 0 of 2 |" in table, table
+
+
+HEADER = "system,env,seed,scale,budget_of,env_steps,gradient_steps,wall_seconds,mean_return,std_return,phases,resumed_at"
+
+
+def write_runs(out: Path, runs: dict[tuple[str, str, int], list[tuple[int, int, float, int]]]) -> None:
+    """CSVs of finished runs: (system, env, seed) -> [(env steps, gradient steps, return, phases), ...]."""
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    for (system, env, seed), points in runs.items():
+        lines = [f"{system},{env},{seed},1.0,,{k},{g},60.0,{score},0.0,{p}," for k, g, score, p in points]
+        (out / "runs" / f"{system}__{env}__{seed}.csv").write_text("\n".join([HEADER, *lines]) + "\n")
+
+
+def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) -> None:
+    # SPEQ evaluates its final actor twice at 100k (before and after its last phase): the score is the
+    # last evaluation, 'mean at end' the mean of both; +- is the sample std (ddof = 1)
+    runs = {
+        ("speq", "A-v0", 0): [(50_000, 9, 10.0, 0), (100_000, 10, 100.0, 9), (100_000, 20, 200.0, 10)],
+        ("speq", "A-v0", 1): [(50_000, 9, 10.0, 0), (100_000, 10, 300.0, 9), (100_000, 20, 400.0, 10)],
+        ("speq_no_phases", "A-v0", 0): [(100_000, 10, 150.0, 0)],
+        ("speq_no_phases", "A-v0", 1): [(100_000, 10, 250.0, 0)],
+        ("sac", "A-v0", 0): [(100_000, 10, 50.0, 0)],
+        ("sac", "A-v0", 1): [(100_000, 10, 150.0, 0)],
+        ("droq", "A-v0", 0): [(100_000, 80, 300.0, 0)],
+        ("droq", "A-v0", 1): [(100_000, 80, 300.0, 0)],
+    }
+    write_runs(tmp_path, runs)
+    # minutes measured alike: 1 ms a random step, 2 ms an online step (DroQ 8), 1 ms a phase update
+    timing = [{"system": s, "env": "A-v0", "t_random": 1.0, "t_online": 8.0 if s == "droq" else 2.0,
+               "t_update": 1.0 if s == "speq" else 0.0, "compile": 60.0 if s == "speq" else 0.0}
+              for s in ("sac", "speq_no_phases", "speq", "droq")]  # fmt: skip
+    (tmp_path / "minutes.json").write_text(json.dumps({"rows": timing}))
+    table = harness("report", "--out", str(tmp_path), "--minutes", str(tmp_path / "minutes.json")).stdout
+    # scores 200 and 400: mean 300, sample std 141.4 (the population std would be 100.0)
+    assert "| A-v0 | speq | 0, 1 | 20 | " in table and "| 300.0 +- 141.4 | 250.0 +- 141.4 |" in table, table
+    # minutes: 5,000 random ms + 95,000 x 2 ms + 10 phases x 75,000 x 1 ms, + 1 minute of compiling
+    speq_minutes = (5_000 + 95_000 * 2 + 750_000) / 60_000 + 1
+    droq_minutes = (5_000 + 95_000 * 8) / 60_000
+    assert f"| A-v0 | speq | 0, 1 | 20 | {speq_minutes:,.1f} |" in table, table
+    assert f"| A-v0 | droq | 0, 1 | 80 | {droq_minutes:,.1f} | 300.0 +- 0.0 |" in table, table
+    ratio = f"| measured | {20 / 80:.2f} | {speq_minutes / droq_minutes:.2f} | {300 / 300:.2f} |"
+    assert "| the paper (Table 1, 300k, 4 envs) | 0.44 | 0.48 | 1.01 |" in table and ratio in table, table
+    # what the phases add over the critics alone, and the critics over SAC: differences of the mean scores
+    assert "| A-v0 | phases: speq - speq_no_phases | 100.0 |" in table, table
+    assert "| A-v0 | critics: speq_no_phases - sac | 100.0 |" in table, table
+    assert (tmp_path / "figures" / "score_vs_minutes.png").stat().st_size > 10_000
+
+
+def test_the_iqm_bootstrap_resamples_seeds_within_each_env() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
+    assert spec is not None and spec.loader is not None
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    # every env keeps its three seeds in each resample, so the mean over envs A (all 0) and B (all 1) is 0.5
+    # in every resample; pooled, a resample could draw six runs of one env
+    groups = [np.zeros(3), np.ones(3)]
+    assert reproduce.bootstrap_ci(groups, np.mean) == (0.5, 0.5)
+    lo, hi = reproduce.bootstrap_ci([np.concatenate(groups)], np.mean)
+    assert lo < 0.3 and hi > 0.7
+    assert np.isnan(reproduce.sample_std([1.0])) and reproduce.sample_std([1.0, 3.0]) == np.sqrt(2.0)

@@ -70,9 +70,10 @@ class EarlyStopping:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"early_stopping must be None, an EarlyStopping or a dict of its fields, got {value!r}")
-        unknown = sorted(set(value) - {f.name for f in fields(cls)})
+        names = [f.name for f in fields(cls)]
+        unknown = [k for k in value if k not in names]  # in the order given: a key may be any object
         if unknown:
-            raise ValueError(f"early_stopping: unknown field(s) {unknown}; the fields are {[f.name for f in fields(cls)]}")
+            raise ValueError(f"early_stopping: unknown field(s) {unknown}; the fields are {names}")
         if "patience" not in value:
             raise ValueError(f"early_stopping needs a patience, got {value!r}")
         return cls(**value)

@@ -437,15 +437,31 @@ class SPEQ(SAC):
              custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
              **kwargs: Any) -> SelfSPEQ:  # fmt: skip
         """SB3's ``load``; overrides must be constructor arguments and are checked as the constructor checks them."""
-        unknown = sorted(set(kwargs) - set(inspect.signature(cls.__init__).parameters))
+        unknown = sorted(set(kwargs) - _init_arguments(cls))
         if unknown:
-            raise ValueError(f"SPEQ.load: {unknown} are not SPEQ arguments (see help(SPEQ))")
+            raise ValueError(f"{cls.__name__}.load: {unknown} are not {cls.__name__} arguments (see help({cls.__name__}))")
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def _excluded_save_params(self) -> list[str]:
         # rebuilt from the policy and the callbacks of each learn(), never saved
         excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar"]
         return [*super()._excluded_save_params(), *excluded]
+
+
+def _init_arguments(cls: type) -> set[str]:
+    """
+    The named arguments of ``cls``'s constructor: over its MRO, up to the first ``__init__`` that takes no
+    ``**kwargs`` (a subclass that adds one argument and passes the rest on takes SPEQ's too).
+    """
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(vars(klass)["__init__"]).parameters.values()
+        names |= {p.name for p in parameters if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
+        if all(p.kind is not p.VAR_KEYWORD for p in parameters):
+            break
+    return names - {"self"}
 
 
 __all__ = ["SPEQ", "NonFiniteLossError"]

@@ -92,20 +92,26 @@ def _read_hyperparameters(self: Any, read: Any) -> Any:
 
 
 def _optimize(self: Any, optimize: Any) -> Any:
-    """A database ``--storage`` through :mod:`sb3_speq.zoo.storage`, heartbeats every ``SB3_SPEQ_HEARTBEAT_INTERVAL`` s."""
-    if self.storage is None or self.storage.endswith(".log"):
+    """
+    A ``--storage`` (database or journal file) through :mod:`sb3_speq.zoo.storage`: a study that exists with other
+    directions is refused before any trial; a database's trials send heartbeats every ``SB3_SPEQ_HEARTBEAT_INTERVAL`` s.
+    """
+    if self.storage is None:
         return optimize(self)
     import optuna
 
     from sb3_speq.zoo.storage import HEARTBEAT_INTERVAL, open_storage, open_study
 
     storage = open_storage(self.storage, int(os.environ.get("SB3_SPEQ_HEARTBEAT_INTERVAL", HEARTBEAT_INTERVAL)) or None)
+    journal = self.storage.endswith(".log")
     original = optuna.create_study
 
     def create_study(*, study_name: str | None = None, direction: str = "maximize", **kwargs: Any) -> optuna.Study:
-        if study_name is None:
-            raise ValueError("--study-name is needed with a database --storage: without it every worker makes its own study")
         kwargs.pop("storage", None), kwargs.pop("load_if_exists", None)
+        if study_name is None:
+            if journal:  # a new study of its own, as RL Zoo makes it: no existing directions to refuse
+                return original(storage=storage, direction=optuna.study.StudyDirection[direction.upper()], **kwargs)
+            raise ValueError("--study-name is needed with a database --storage: without it every worker makes its own study")
         return open_study(storage, study_name, [direction], **kwargs)
 
     optuna.create_study = create_study  # type: ignore[assignment]

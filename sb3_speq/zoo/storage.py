@@ -5,6 +5,7 @@ from __future__ import annotations
 import random
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import optuna
@@ -13,6 +14,17 @@ import optuna
 HEARTBEAT_INTERVAL = 60
 #: times a failed (stale) trial's parameters are tried again
 MAX_RETRY = 3
+#: seconds a database server has to answer a new connection (a URL's own ``connect_timeout`` wins)
+CONNECT_TIMEOUT = 10
+#: the module a SQLAlchemy driver imports -> (the package that installs it, this package's extra that has it)
+DRIVERS = {
+    "psycopg": ("'psycopg[binary]'", "distributed"),
+    "psycopg2": ("psycopg2-binary", None),
+    "MySQLdb": ("mysqlclient", None),
+    "pymysql": ("PyMySQL", None),
+}
+#: the directions a study can have
+DIRECTIONS = ("maximize", "minimize")
 
 
 class StorageError(ValueError):
@@ -37,26 +49,42 @@ def open_storage(
     if url.endswith(".log"):
         from optuna.storages.journal import JournalFileBackend
 
+        Path(url).parent.mkdir(parents=True, exist_ok=True)  # as RL Zoo does for its own journal files
         return optuna.storages.JournalStorage(JournalFileBackend(url))
     import sqlalchemy
     from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError, ProgrammingError
 
     try:
         parsed = sqlalchemy.engine.make_url(url)
+    except (ArgumentError, ValueError) as error:
+        raise StorageError(f"storage: {url!r} is not a database URL ({error})") from None
+    shown = parsed.render_as_string(hide_password=True)
+    if parsed.get_backend_name() in ("postgresql", "mysql") and "connect_timeout" not in parsed.query:
+        parsed = parsed.update_query_dict({"connect_timeout": str(CONNECT_TIMEOUT)})  # never wait forever
+    try:
         engine = sqlalchemy.create_engine(parsed)
     except (ArgumentError, NoSuchModuleError, ValueError) as error:
-        raise StorageError(f"storage: {url!r} is not a database URL ({error})") from None
+        raise StorageError(f"storage: {shown} is not a database URL ({error})") from None
+    except ImportError as error:
+        raise StorageError(f"storage {shown}: {_missing_driver(error)}") from None
     try:
         engine.connect().close()
     except DBAPIError as error:
         message = str(error.orig).strip().splitlines()[0] if error.orig is not None else str(error)
-        if "password" in message or "authentication" in message:
+        if parsed.get_backend_name() == "sqlite":
+            reason = f"the database file {parsed.database} cannot be opened"
+        elif "password" in message or "authentication" in message:
             reason = f"the server refused the credentials of user {parsed.username!r}"
+        elif "resolve" in message:
+            reason = f"the host {parsed.host!r} cannot be resolved"
+        elif "timeout" in message.lower():
+            reason = f"the server did not answer within the connect timeout ({parsed.query['connect_timeout']} s)"
         else:
             reason = "the server cannot be reached (is it running, and is the port open?)"
-        raise StorageError(f"storage {parsed.render_as_string(hide_password=True)}: {reason}: {message}") from None
+        raise StorageError(f"storage {shown}: {reason}: {message}") from None
     finally:
         engine.dispose()
+    url = parsed.render_as_string(hide_password=False)
     kwargs: dict[str, Any] = {"heartbeat_interval": heartbeat_interval, "grace_period": grace_period}
     if heartbeat_interval and hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # Optuna >= 4.9
         kwargs["heartbeat_stale_trial_callback"] = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=max_retry)
@@ -70,13 +98,37 @@ def open_storage(
     return optuna.storages.RDBStorage(url, **kwargs)  # the fifth try raises what it meets
 
 
+def _missing_driver(error: ImportError) -> str:
+    """What to install for the database driver that ``error`` did not find."""
+    module = (error.name or "").split(".")[0]
+    if module not in DRIVERS:
+        return f"the database driver is not installed ({error})"
+    package, extra = DRIVERS[module]
+    hint = f"pip install {package}"
+    if extra is not None:
+        hint += f" (or pip install 'sb3-speq[{extra}]')"
+    elif module == "psycopg2":
+        hint += " (or use postgresql+psycopg:// with pip install 'sb3-speq[distributed]')"
+    return f"its driver {module!r} is not installed: {hint}"
+
+
 def open_study(
-    storage: optuna.storages.BaseStorage | str, study_name: str, directions: Sequence[str], **kwargs: Any
+    storage: optuna.storages.BaseStorage | str, study_name: str, directions: str | Sequence[str], **kwargs: Any
 ) -> optuna.Study:
     """
     Create or load the study ``study_name`` in ``storage`` (from :func:`open_storage`, or a URL); refuse one
     that exists with other ``directions`` (left unchanged). ``kwargs`` go to ``optuna.create_study``.
+
+    :param directions: ``"maximize"`` / ``"minimize"``, or a list of them (one per objective)
     """
+    if not isinstance(study_name, str) or not study_name:
+        raise ValueError(f"study_name must be a non-empty string, got {study_name!r}")
+    directions = [directions] if isinstance(directions, str) else list(directions)
+    if not directions:
+        raise ValueError("directions: give at least one ('maximize' or 'minimize')")
+    for direction in directions:
+        if not isinstance(direction, str) or direction.lower() not in DIRECTIONS:
+            raise ValueError(f"directions: {direction!r} is not 'maximize' or 'minimize'")
     if isinstance(storage, str):
         storage = open_storage(storage)
     wanted = [optuna.study.StudyDirection[d.upper()] for d in directions]
