@@ -316,18 +316,20 @@ def load_minutes(path: Path | None) -> dict[tuple[str, str], dict]:
 
 def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
     """
-    The minutes a row's run took to its env steps and phases at the timings measured alike (end_to_end.py's
-    formula with the run's own scale); nan without a timing for its system and env.
+    The minutes a row's run took to its env steps and phase updates at the timings measured alike (end_to_end.py's
+    formula with the run's own scale; phase updates from its gradient steps); nan without a timing for its system
+    and env.
     """
     t = timing.get((row["system"].split("+")[0], row["env"]))
     if t is None:
         return float("nan")
     random_steps = max(int(5_000 * row["scale"]), 1)
-    n_updates = max(int(75_000 * row["scale"]), 1)
-    phases = int(row["phases"] or 0)
-    ms = min(row["env_steps"], random_steps) * t["t_random"] + max(row["env_steps"] - random_steps, 0) * t["t_online"]
-    ms += phases * n_updates * t["t_update"]
-    return ms / 60_000 + (t["compile"] / 60 if phases else 0.0)
+    online = max(row["env_steps"] - random_steps, 0)
+    ms = min(row["env_steps"], random_steps) * t["t_random"] + online * t["t_online"]
+    # a phase's critic updates: what the run made beyond its online updates (2 critics + the actor per step)
+    phase_updates = max(row["gradient_steps"] - 3 * online, 0) / 2 if t["t_update"] > 0 else 0
+    ms += phase_updates * t["t_update"]
+    return ms / 60_000 + (t["compile"] / 60 if phase_updates else 0.0)
 
 
 def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | None) -> list[str]:
@@ -499,7 +501,8 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
                 y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
                 keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis
                 color = f"C{selected.index(s)}"  # one colour per system across panels
-                ax.plot(x[keep], y.mean(0)[keep], label=f"{s} (seeds {', '.join(map(str, seeds))})", color=color)
+                label = f"{s} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+                ax.plot(x[keep], y.mean(0)[keep], label=label, color=color)
                 ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
             ax.set_title(e)
             ax.set_xlabel(AXIS_LABELS[x_key] if x_key != "minutes" or timing else "wall minutes (shared cores)")
@@ -640,7 +643,8 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
             runs = [sorted(run, key=lambda r: (r["env_steps"], r["gradient_steps"])) for run in groups[key].values()]
             n = min(len(run) for run in runs)
             y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-            label = f"{_label(*key)}, seeds {', '.join(map(str, sorted(groups[key])))}"
+            seeds = sorted(groups[key])
+            label = f"{_label(*key)}, seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
             for ax, x_key in zip(axes, x_keys):
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
                 keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis

@@ -204,15 +204,17 @@ def write_runs(out: Path, runs: dict[tuple[str, str, int], list[tuple[int, int, 
 def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) -> None:
     # SPEQ evaluates its final actor twice at 100k (before and after its last phase): the score is the
     # last evaluation, 'mean at end' the mean of both; +- is the sample std (ddof = 1)
+    # gradient steps as the paper's schedule makes them: 3 per online step, 2 x 75,000 per phase; DroQ 41
+    mid, before = (50_000, 135_000 + 4 * 150_000, 10.0, 4), (100_000, 285_000 + 9 * 150_000)
     runs = {
-        ("speq", "A-v0", 0): [(50_000, 9, 10.0, 0), (100_000, 10, 100.0, 9), (100_000, 20, 200.0, 10)],
-        ("speq", "A-v0", 1): [(50_000, 9, 10.0, 0), (100_000, 10, 300.0, 9), (100_000, 20, 400.0, 10)],
-        ("speq_no_phases", "A-v0", 0): [(100_000, 10, 150.0, 0)],
-        ("speq_no_phases", "A-v0", 1): [(100_000, 10, 250.0, 0)],
-        ("sac", "A-v0", 0): [(100_000, 10, 50.0, 0)],
-        ("sac", "A-v0", 1): [(100_000, 10, 150.0, 0)],
-        ("droq", "A-v0", 0): [(100_000, 80, 300.0, 0)],
-        ("droq", "A-v0", 1): [(100_000, 80, 300.0, 0)],
+        ("speq", "A-v0", 0): [mid, (*before, 100.0, 9), (100_000, 1_785_000, 200.0, 10)],
+        ("speq", "A-v0", 1): [mid, (*before, 300.0, 9), (100_000, 1_785_000, 400.0, 10)],
+        ("speq_no_phases", "A-v0", 0): [(100_000, 285_000, 150.0, 0)],
+        ("speq_no_phases", "A-v0", 1): [(100_000, 285_000, 250.0, 0)],
+        ("sac", "A-v0", 0): [(100_000, 285_000, 50.0, 0)],
+        ("sac", "A-v0", 1): [(100_000, 285_000, 150.0, 0)],
+        ("droq", "A-v0", 0): [(100_000, 3_895_000, 300.0, 0)],
+        ("droq", "A-v0", 1): [(100_000, 3_895_000, 300.0, 0)],
     }
     write_runs(tmp_path, runs)
     # minutes measured alike: 1 ms a random step, 2 ms an online step (DroQ 8), 1 ms a phase update
@@ -222,13 +224,13 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     (tmp_path / "minutes.json").write_text(json.dumps({"rows": timing}))
     table = harness("report", "--out", str(tmp_path), "--minutes", str(tmp_path / "minutes.json")).stdout
     # scores 200 and 400: mean 300, sample std 141.4 (the population std would be 100.0)
-    assert "| A-v0 | speq | 0, 1 | 20 | " in table and "| 300.0 +- 141.4 | 250.0 +- 141.4 |" in table, table
+    assert "| A-v0 | speq | 0, 1 | 1,785,000 | " in table and "| 300.0 +- 141.4 | 250.0 +- 141.4 |" in table, table
     # minutes: 5,000 random ms + 95,000 x 2 ms + 10 phases x 75,000 x 1 ms, + 1 minute of compiling
     speq_minutes = (5_000 + 95_000 * 2 + 750_000) / 60_000 + 1
     droq_minutes = (5_000 + 95_000 * 8) / 60_000
-    assert f"| A-v0 | speq | 0, 1 | 20 | {speq_minutes:,.1f} |" in table, table
-    assert f"| A-v0 | droq | 0, 1 | 80 | {droq_minutes:,.1f} | 300.0 +- 0.0 |" in table, table
-    ratio = f"| measured | {20 / 80:.2f} | {speq_minutes / droq_minutes:.2f} | {300 / 300:.2f} |"
+    assert f"| A-v0 | speq | 0, 1 | 1,785,000 | {speq_minutes:,.1f} |" in table, table
+    assert f"| A-v0 | droq | 0, 1 | 3,895,000 | {droq_minutes:,.1f} | 300.0 +- 0.0 |" in table, table
+    ratio = f"| measured | {1_785_000 / 3_895_000:.2f} | {speq_minutes / droq_minutes:.2f} | {300 / 300:.2f} |"
     assert "| the paper (Table 1, 300k, 4 envs) | 0.44 | 0.48 | 1.01 |" in table and ratio in table, table
     # what the phases add over the critics alone, and the critics over SAC: differences of the mean scores
     assert "| A-v0 | phases: speq - speq_no_phases | 100.0 |" in table, table
