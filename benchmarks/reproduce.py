@@ -34,6 +34,7 @@ from __future__ import annotations
 import argparse
 import ast
 import csv
+import hashlib
 import itertools
 import json
 import os
@@ -104,7 +105,46 @@ PHASE_FIELDS = [
 
 
 def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
-    """Train one (system, env, seed), evaluating as it goes; writes ``<out>/runs/<name>.csv``."""
+    """Train one (system, env, seed), evaluating as it goes, unless done; writes ``<out>/runs/<name>.csv``."""
+    name = run_name(system, env_id, seed, args)
+    if (Path(args["out"]) / "runs" / f"{name}.csv").exists():
+        return f"skip {name} (done)"
+    result = train_run(system, env_id, seed, args)
+    write_run(Path(args["out"]), result)
+    shutil.rmtree(Path(args["out"]) / "checkpoints" / name, ignore_errors=True)
+    return done_message(result)
+
+
+def done_message(result: dict[str, Any]) -> str:
+    last = result["rows"][-1]
+    return f"done {result['name']}: return {last['mean_return']} after {last['env_steps']} steps in {last['wall_seconds']} s"
+
+
+def write_run(out: Path, result: dict[str, Any]) -> None:
+    """A finished run's files: its phases' CSV and settings first, then its CSV at once (a run is done only then)."""
+    path = out / "runs" / f"{result['name']}.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as f:
+        writer = csv.DictWriter(f, FIELDS)
+        writer.writeheader()
+        writer.writerows(result["rows"])
+    if result["phase_rows"]:
+        phase_path = out / "phases" / f"{result['name']}.csv"
+        phase_path.parent.mkdir(parents=True, exist_ok=True)
+        with phase_path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, PHASE_FIELDS)
+            writer.writeheader()
+            writer.writerows(result["phase_rows"])
+    path.with_suffix(".json").write_text(json.dumps(result["settings"], indent=1) + "\n")  # what the run ran with
+    os.replace(tmp, path)
+
+
+def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]:
+    """
+    Train one (system, env, seed), evaluating as it goes, checkpointed under ``<out>/checkpoints/<name>/``
+    (resumed from there); returns its name, rows, phase rows and settings, and writes no result.
+    """
     import gymnasium as gym
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
@@ -120,15 +160,13 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
     if args.get("tag"):
         system = f"{preset}+{args['tag']}"  # the variant's name in file names, CSVs and the report
     name = run_name(preset, env_id, seed, args)
-    path = Path(args["out"]) / "runs" / f"{name}.csv"
-    if path.exists():
-        return f"skip {name} (done)"
     recorded = run_settings(preset, args)
     scale = args["scale"]
     env_kwargs = args.get("env_kwargs", {})  # --env-set: the same arguments for training and evaluation
     env = gym.make(env_id, **env_kwargs) if env_kwargs else env_id
     model = make_model(preset, env, env_id=env_id, scale=scale, seed=seed, device=args["device"], **overrides)
     eval_env = Monitor(gym.make(env_id, **env_kwargs))  # the scores are the episodes' own returns
+    eval_env.reset(seed=seed)  # the evaluations' start states follow the seed: a run's CSV can be repeated
     eval_every = args.get("eval_every") or max(int(1_000 * scale), 1)
     budget = None
     if args["budget_of"]:
@@ -218,23 +256,91 @@ def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
         model_gradient_count(model).total,
     ):
         evaluate()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    if phase_rows:
-        phase_path = Path(args["out"]) / "phases" / f"{name}.csv"
-        phase_path.parent.mkdir(parents=True, exist_ok=True)
-        with phase_path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, PHASE_FIELDS)
-            writer.writeheader()
-            writer.writerows(phase_rows)
-    path.with_suffix(".json").write_text(json.dumps(recorded, indent=1) + "\n")  # what the run ran with
-    os.replace(tmp, path)  # a run is done only once its CSV is complete
-    shutil.rmtree(checkpoint, ignore_errors=True)
-    return f"done {name}: return {rows[-1]['mean_return']} after {rows[-1]['env_steps']} steps in {rows[-1]['wall_seconds']} s"
+    return {"name": name, "rows": rows, "phase_rows": phase_rows, "settings": recorded}
+
+
+def ray_node_dir(out: str) -> Path:
+    """Where a Ray task keeps its run's checkpoints on the node that runs it (``SB3_SPEQ_RAY_DIR`` or ~/.cache)."""
+    root = Path(os.environ.get("SB3_SPEQ_RAY_DIR") or Path.home() / ".cache" / "sb3-speq" / "ray")
+    return root / f"{Path(out).name}-{hashlib.sha1(str(Path(out).resolve()).encode()).hexdigest()[:8]}"
+
+
+def run_on_ray(jobs: list[tuple[str, str, int]], args: dict) -> int:
+    """
+    Each run that is not done as one Ray task with ``num_cpus`` = ``--threads`` on the cluster at ``--ray``; its
+    rows come back here and are written into ``--out``. A task that fails, or whose node dies, is retried
+    (``--ray-retries``) and this says so. Returns the number of runs that failed every attempt.
+    """
+    try:
+        import ray
+        from ray.util.scheduling_strategies import NodeAffinitySchedulingStrategy
+    except ImportError:
+        raise SystemExit("--ray needs Ray on this machine and every node: pip install 'sb3-speq[ray]'") from None
+    out = Path(args["out"])
+    todo = []
+    for job in jobs:
+        name = run_name(*job, args)
+        if (out / "runs" / f"{name}.csv").exists():
+            print(f"skip {name} (done)", flush=True)
+        else:
+            todo.append((name, job))
+    if not todo:
+        return 0
+    ray.init(address=args["ray"], log_to_driver=False)
+    driver = ray.get_runtime_context().get_node_id()
+    cpus = ray.cluster_resources().get("CPU", 0)
+    print(
+        f"Ray cluster at {args['ray']}: {len(ray.nodes())} nodes, {cpus:g} CPUs; this driver on node {driver[:12]}", flush=True
+    )
+
+    @ray.remote(num_cpus=0)
+    class Tracker:
+        """Where each attempt of each run started, as the tasks report it."""
+
+        def __init__(self) -> None:
+            self.events: list[tuple[str, str]] = []
+
+        def started(self, name: str, node: str) -> None:
+            self.events.append((name, node))
+
+        def drain(self) -> list[tuple[str, str]]:
+            events, self.events = self.events, []
+            return events
+
+    here = NodeAffinitySchedulingStrategy(node_id=driver, soft=True)
+    tracker = Tracker.options(scheduling_strategy=here).remote()  # type: ignore[attr-defined]
+
+    @ray.remote(num_cpus=args["threads"], max_retries=args["ray_retries"], retry_exceptions=True)
+    def task(name: str, job: tuple[str, str, int]) -> dict[str, Any]:
+        node = ray.get_runtime_context().get_node_id()
+        tracker.started.remote(name, node)  # not waited for: a task that waits gives its CPUs back meanwhile
+        local = {**args, "out": str(ray_node_dir(args["out"]))}  # this node's checkpoints: resumed on this node
+        result = train_run(*job, local)
+        shutil.rmtree(Path(local["out"]) / "checkpoints" / name, ignore_errors=True)
+        return {**result, "node": node}
+
+    names = {task.remote(name, job): name for name, job in todo}
+    attempts: dict[str, list[str]] = {}
+    pending, failed = list(names), 0
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+        for name, node in ray.get(tracker.drain.remote()):
+            attempts.setdefault(name, []).append(node)
+            if len(attempts[name]) == 1:
+                print(f"start {name} on node {node[:12]}", flush=True)
+            else:
+                why = f"attempt {len(attempts[name])}: the last one failed or its node died"
+                print(f"retry {name} on node {node[:12]} ({why})", flush=True)
+        for ref in done:
+            try:
+                result = ray.get(ref)
+            except ray.exceptions.RayError as error:
+                failed += 1
+                print(f"failed {names[ref]} after {len(attempts.get(names[ref], []))} attempt(s): {error}", flush=True)
+                continue
+            write_run(out, result)
+            print(f"{done_message(result)} on node {result['node'][:12]}", flush=True)
+    return failed
 
 
 def load(out: Path) -> list[dict]:
@@ -852,6 +958,14 @@ def main() -> None:
     )  # fmt: skip
     run.add_argument("--tag", default="", help="names the --set / --env-set variant: its runs are <system>+<tag>")
     run.add_argument("--out", default="benchmarks/results/reproduce")
+    run.add_argument(
+        "--ray",
+        default=None,
+        metavar="ADDRESS",
+        help="run each (system, env, seed) as a Ray task on the cluster at ADDRESS ('auto', a head's host:port or "
+        "ray://host:port), --threads CPUs each; the results are written into --out here",
+    )
+    run.add_argument("--ray-retries", type=int, default=3, help="with --ray: times a failed task is tried again")
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
     rep.add_argument(
@@ -876,6 +990,8 @@ def main() -> None:
     for flag, value in counts.items():
         if value < 1:
             parser.error(f"{flag} must be at least 1, got {value}")
+    if args.ray_retries < 0:
+        parser.error(f"--ray-retries must be at least 0, got {args.ray_retries}")
     if any(seed < 0 for seed in args.seeds):
         parser.error(f"--seeds must be integers >= 0, got {args.seeds}")
     from sb3_speq.presets import PRESETS
@@ -891,7 +1007,11 @@ def main() -> None:
     settings = vars(args) | {"out": str(out), "overrides": overrides, "env_kwargs": env_kwargs}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
     check_jobs(jobs, settings)
-    if args.workers <= 1:
+    if args.ray is not None:
+        failed = run_on_ray(jobs, settings)
+        if failed:
+            raise SystemExit(f"{failed} run(s) failed on every attempt")
+    elif args.workers <= 1:
         for job in jobs:
             print(run_one(*job, settings), flush=True)
     else:
