@@ -78,7 +78,8 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     kwargs: dict[str, Any] = {"learning_starts": args.random_steps, "seed": 0, "device": args.device}
     if system == "speq":
         # compiled as the paper's N = 75,000 phases are ("auto" compiles from 10,000 updates)
-        kwargs.update(stabilization_freq=horizon, stabilization_steps=args.phase_updates, stabilization_compile=True)
+        compile_phase = args.phase_compile == "on"
+        kwargs.update(stabilization_freq=horizon, stabilization_steps=args.phase_updates, stabilization_compile=compile_phase)
     model = make_model(system, env_id, **kwargs)
     clock, phases = StepClock(), PhaseClock()
     start = time.perf_counter()
@@ -117,6 +118,9 @@ def main() -> None:
     parser.add_argument("--online-steps", type=int, default=500)
     parser.add_argument("--phase-updates", type=int, default=3_000)
     parser.add_argument("--chunks", type=int, default=10)
+    parser.add_argument(
+        "--phase-compile", choices=["on", "off"], default="on", help="off: time the eager phase (quick checks only)"
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default="benchmarks/results/minutes")

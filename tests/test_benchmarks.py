@@ -18,8 +18,22 @@ def _run(*args: str) -> str:
 
 def test_stabilization_speed_runs(tmp_path: Path) -> None:
     out = tmp_path / "speed.json"
-    stdout = _run("benchmarks/stabilization_speed.py", "--problems", "hopper", "--buffer-size", "2000",
-                  "--updates", "20", "--repeats", "1", "--no-compile", "--threads", "1", "--json", str(out))  # fmt: skip
+    stdout = _run(
+        "benchmarks/stabilization_speed.py",
+        "--problems",
+        "hopper",
+        "--buffer-size",
+        "2000",
+        "--updates",
+        "20",
+        "--repeats",
+        "1",
+        "--no-compile",
+        "--threads",
+        "1",
+        "--json",
+        str(out),
+    )
     assert "| hopper (11/3) |" in stdout
     row = json.loads(out.read_text())["results"][0]
     assert row["reference_ms"] > 0 and row["eager_ms"] > 0
@@ -38,11 +52,53 @@ def test_validation_curve_runs(tmp_path: Path) -> None:
     model.save(tmp_path / "model.zip")
     model.save_replay_buffer(tmp_path / "buffer.pkl")
     out = tmp_path / "curve.json"
-    stdout = _run("benchmarks/validation_curve.py", "--model", str(tmp_path / "model.zip"), "--buffer",
-                  str(tmp_path / "buffer.pkl"), "--updates", "40", "--check-freq", "20", "--json", str(out),
-                  "--plot", str(tmp_path / "curve.png"))  # fmt: skip
+    stdout = _run(
+        "benchmarks/validation_curve.py",
+        "--model",
+        str(tmp_path / "model.zip"),
+        "--buffer",
+        str(tmp_path / "buffer.pkl"),
+        "--updates",
+        "40",
+        "--check-freq",
+        "20",
+        "--json",
+        str(out),
+        "--plot",
+        str(tmp_path / "curve.png"),
+    )
     assert "update | td | policy | q_bias" in stdout
     curve = json.loads(out.read_text())["curve"]
     assert [row["update"] for row in curve] == [0, 20, 40]  # the phase ran all its updates
     assert curve[0]["td"] != curve[-1]["td"]  # and the critics changed
     assert (tmp_path / "curve.png").stat().st_size > 0
+
+
+def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Path) -> None:
+    stdout = _run(
+        "benchmarks/end_to_end.py",
+        "--envs",
+        "Pendulum-v1",
+        "--random-steps",
+        "20",
+        "--online-steps",
+        "20",
+        "--chunks",
+        "2",
+        "--phase-updates",
+        "20",
+        "--phase-compile",
+        "off",
+        "--out",
+        str(tmp_path),
+    )
+    assert "| Pendulum-v1 | droq |" in stdout and (tmp_path / "minutes.md").exists()
+    rows = {r["system"]: r for r in json.loads((tmp_path / "minutes.json").read_text())["rows"]}
+    assert set(rows) == {"sac", "speq_no_phases", "speq", "droq"}
+    assert rows["droq"]["gradient_steps_per_online_step"] == 20 and rows["sac"]["t_update"] == 0.0
+    speq = rows["speq"]
+    assert speq["t_update"] > 0
+    # 5,000 random steps, 95,000 online ones and 10 phases of 75,000 updates, in minutes
+    expected = (5_000 * speq["t_random"] + 95_000 * speq["t_online"] + 750_000 * speq["t_update"]) / 60_000
+    assert abs(speq["minutes_100k"] - expected - speq["compile"] / 60) < 1e-9
+    assert rows["droq"]["t_online"] > rows["sac"]["t_online"]  # 20 critic updates a step against 1
