@@ -181,6 +181,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     if args.get("checkpoint") and (checkpoint / "state.json").exists():
         # continue an interrupted run from its last checkpoint (the episode in progress was cut)
         state = json.loads((checkpoint / "state.json").read_text())
+        changed = settings_changed(state.get("settings", recorded), recorded)
+        if changed:  # checked before any run for local checkpoints; a Ray node's are checked here
+            raise ValueError(f"{name}: the checkpoint {checkpoint} was made with other settings (recorded, now): {changed}")
         model = type(model).load(checkpoint / "model.zip", env=model.get_env(), device=args["device"])
         model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
         rng = th.load(checkpoint / "rng.pt", weights_only=False)
@@ -307,7 +310,8 @@ def run_on_ray(jobs: list[tuple[str, str, int]], args: dict) -> int:
             events, self.events = self.events, []
             return events
 
-    here = NodeAffinitySchedulingStrategy(node_id=driver, soft=True)
+    # on this driver's node: it lives as long as this driver, whichever other node dies
+    here = NodeAffinitySchedulingStrategy(node_id=driver, soft=False)
     tracker = Tracker.options(scheduling_strategy=here).remote()  # type: ignore[attr-defined]
 
     @ray.remote(num_cpus=args["threads"], max_retries=args["ray_retries"], retry_exceptions=True)
@@ -324,7 +328,12 @@ def run_on_ray(jobs: list[tuple[str, str, int]], args: dict) -> int:
     pending, failed = list(names), 0
     while pending:
         done, pending = ray.wait(pending, num_returns=1, timeout=1.0)
-        for name, node in ray.get(tracker.drain.remote()):
+        try:
+            events = ray.get(tracker.drain.remote())
+        except ray.exceptions.RayError as error:  # progress only: the runs go on without it
+            print(f"(progress lines lost: {type(error).__name__})", flush=True)
+            events = []
+        for name, node in events:
             attempts.setdefault(name, []).append(node)
             if len(attempts[name]) == 1:
                 print(f"start {name} on node {node[:12]}", flush=True)

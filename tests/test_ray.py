@@ -6,6 +6,7 @@ raylet process of its own with 1 CPU), four tiny runs on it, then the worker nod
 from __future__ import annotations
 
 import csv
+import os
 import re
 import subprocess
 import sys
@@ -27,17 +28,22 @@ TINY = ["--seeds", "0", "1", "--systems", "sac", "speq", "--steps", "120", "--sc
 
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    # the nodes' workers inherit this: their checkpoints go to a throwaway folder, not ~/.cache
+    saved = os.environ.get("SB3_SPEQ_RAY_DIR")
+    os.environ["SB3_SPEQ_RAY_DIR"] = str(tmp_path_factory.mktemp("nodes"))
     nodes = Cluster(initialize_head=True, head_node_args={"num_cpus": 1})
     nodes.add_node(num_cpus=1)
     nodes.wait_for_nodes()
     yield nodes
     nodes.shutdown()
+    if saved is None:
+        os.environ.pop("SB3_SPEQ_RAY_DIR")
+    else:
+        os.environ["SB3_SPEQ_RAY_DIR"] = saved
 
 
-def environment(tmp_path: Path) -> dict[str, str]:
-    import os
-
-    return {**os.environ, "SB3_SPEQ_RAY_DIR": str(tmp_path / "nodes"), "OMP_NUM_THREADS": "1"}
+def environment() -> dict[str, str]:
+    return {**os.environ, "OMP_NUM_THREADS": "1"}
 
 
 def table(path: Path, skip: set[str]) -> list[dict[str, str]]:
@@ -49,7 +55,7 @@ def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_pat
     ray_out, local_out = tmp_path / "ray", tmp_path / "local"
     result = subprocess.run(
         [*RUN, *TINY, "--out", str(ray_out), "--ray", cluster.address],
-        env=environment(tmp_path),
+        env=environment(),
         capture_output=True,
         text=True,
         timeout=900,
@@ -96,7 +102,7 @@ def test_a_run_whose_node_dies_is_retried_on_the_other_node(cluster: Any, tmp_pa
     settings = ["--seeds", "0", "1", "--systems", "sac", "--steps", "600", "--scale", "0.02", "--eval-episodes", "1"]
     out = tmp_path / "out"
     command = [*RUN, *settings, "--out", str(out), "--ray", cluster.address]
-    driver = subprocess.Popen(command, env=environment(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    driver = subprocess.Popen(command, env=environment(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     assert driver.stdout is not None
     lines: list[str] = []
     (worker,) = cluster.worker_nodes
@@ -116,9 +122,11 @@ def test_a_run_whose_node_dies_is_retried_on_the_other_node(cluster: Any, tmp_pa
     cluster.remove_node(worker, allow_graceful=False)
     rest, _ = driver.communicate(timeout=900)
     output = "".join(lines) + rest
-    assert driver.returncode == 0, output[-3000:]
-    assert f"retry {victim} on node {cluster.head_node.node_id[:12]}" in output, output
-    assert re.search(rf"^done {victim}: return \S+ after 600 steps", output, re.M), output
+    # the driver's own lines (Ray adds the dead node's logs to its output)
+    progress = "\n".join(line for line in output.splitlines() if not line.startswith(("[", " ", "\t")))
+    assert driver.returncode == 0, progress[-5000:]
+    assert f"retry {victim} on node {cluster.head_node.node_id[:12]}" in output, progress[-5000:]
+    assert re.search(rf"^done {victim}: return \S+ after 600 steps", output, re.M), progress[-5000:]
     # complete, once: every evaluation of the schedule, none twice (and the final model's, after the last update)
     rows = table(out / "runs" / f"{victim}.csv", set())
     assert [int(r["env_steps"]) for r in rows] == [*range(20, 620, 20), 600], [r["env_steps"] for r in rows]
