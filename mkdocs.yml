@@ -5,6 +5,7 @@ docs_dir: docs
 nav:
   - Home: index.md
   - SPEQ: speq.md
+  - Phases: phases.md
   - Adaptive stabilization: adaptive.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md

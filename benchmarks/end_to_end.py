@@ -37,7 +37,8 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_speq.presets import make_model
-from sb3_speq.speq.schedule import StabilizationCallback, phases_due
+from sb3_speq.speq.callbacks import StabilizationCallback
+from sb3_speq.speq.schedule import phases_due
 
 SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
 #: the paper's schedule, which the minutes are scaled to

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import torch as th
 
+from sb3_speq.speq.fast_phase import FastStabilization
 from sb3_speq.speq.losses import target_subset
-from sb3_speq.speq.stabilization import FastStabilization
 
 PIECES = ("batch indices", "rows and noise", "dropout masks", "forward (compiled)", "loss read", "zero_grad",
           "backward (compiled)", "Adam.step()", "target update")  # fmt: skip

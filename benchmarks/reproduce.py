@@ -153,7 +153,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
 
     from sb3_speq import SPEQ
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
-    from sb3_speq.speq.schedule import StabilizationCallback
+    from sb3_speq.speq.callbacks import StabilizationCallback
 
     th.set_num_threads(args["threads"])
     preset, overrides = system, args.get("overrides", {})

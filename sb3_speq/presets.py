@@ -11,7 +11,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_speq.speq.schedule import phases_due
+from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
 
 #: per-environment settings: the MBPO target entropies of the authors' code, and the dropout rates of
@@ -64,30 +64,73 @@ PRESETS: dict[str, Preset] = {
         Preset("sac", "SAC at UTD 1 (SB3's SAC)", "sac"),
         _droq(20, "droq"),
         *(_droq(utd) for utd in (2, 3, 9, 20)),  # the Figure 4 sweep; droq_utd20 is droq
-        Preset("redq", "RedQ: 10 plain critics, target from a random 2, UTD 20, actor once per env step", "speq",
-               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2}, _REDQ),
+        Preset(
+            "redq",
+            "RedQ: 10 plain critics, target from a random 2, UTD 20, actor once per env step",
+            "speq",
+            {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2},
+            _REDQ,
+        ),
         # the SMR reference code: target entropy -|A|, mean action + N(0, 0.1 max_action) exploration
-        Preset("smr_sac", "SMR-SAC: each sampled batch reused M = 10 times", "speq",
-               {**_NO_PHASES, "sample_reuse": 10, "actor_q_reduction": "min"}, _PLAIN,
-               env_target_entropy=False, exploration_noise=0.1),
-        Preset("smr_redq", "SMR-RedQ: RedQ with each batch reused M = 5 times", "speq",
-               {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
-               _REDQ, env_target_entropy=False, exploration_noise=0.1),
+        Preset(
+            "smr_sac",
+            "SMR-SAC: each sampled batch reused M = 10 times",
+            "speq",
+            {**_NO_PHASES, "sample_reuse": 10, "actor_q_reduction": "min"},
+            _PLAIN,
+            env_target_entropy=False,
+            exploration_noise=0.1,
+        ),
+        Preset(
+            "smr_redq",
+            "SMR-RedQ: RedQ with each batch reused M = 5 times",
+            "speq",
+            {**_NO_PHASES, "gradient_steps": 20, "policy_delay": 20, "n_target_critics": 2, "sample_reuse": 5},
+            _REDQ,
+            env_target_entropy=False,
+            exploration_noise=0.1,
+        ),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
-        Preset("speq_no_phases", "SPEQ's critics and actor loss at UTD 1, no phases (the control for what phases add)",
-               "speq", _NO_PHASES, env_dropout=True),
-        Preset("speq_adaptive", "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
-               "speq", env_dropout=True,
-               early_stopping={"patience": 10_000, "check_freq": 1_000}),
+        Preset(
+            "speq_no_phases",
+            "SPEQ's critics and actor loss at UTD 1, no phases (the control for what phases add)",
+            "speq",
+            _NO_PHASES,
+            env_dropout=True,
+        ),
+        Preset(
+            "speq_adaptive",
+            "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
+            "speq",
+            env_dropout=True,
+            early_stopping={"patience": 10_000, "check_freq": 1_000},
+        ),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
-        Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq",
-               {"n_target_critics": 2}, _REDQ),
-        Preset("speq_policy_too", "ablation: the policy is updated in phases too", "speq",
-               {"stabilization_updates": "critic_actor"}, env_dropout=True),
-        Preset("speq_policy_only", "ablation: only the policy is updated in phases", "speq",
-               {"stabilization_updates": "actor"}, env_dropout=True),
+        Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq", {"n_target_critics": 2}, _REDQ),
+        Preset(
+            "speq_policy_too",
+            "ablation: the policy is updated in phases too",
+            "speq",
+            {"stabilization_updates": "critic_actor"},
+            env_dropout=True,
+        ),
+        Preset(
+            "speq_policy_only",
+            "ablation: only the policy is updated in phases",
+            "speq",
+            {"stabilization_updates": "actor"},
+            env_dropout=True,
+        ),
     ]
-}  # fmt: skip
+}
+
+
+def scaled_defaults(algo: str, scale: float = 1.0) -> dict[str, int]:
+    """The paper's random steps and, for ``algo="speq"``, its F and N (SPEQ's defaults), times ``scale``, at least 1."""
+    values = {"learning_starts": LEARNING_STARTS}
+    if algo == "speq":
+        values.update(stabilization_freq=STABILIZATION_FREQ, stabilization_steps=STABILIZATION_STEPS)
+    return {name: max(int(value * scale), 1) for name, value in values.items()}
 
 
 def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any) -> SAC:
@@ -109,15 +152,12 @@ def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale:
     # the model may write into the dicts it is given (SB3 adds use_sde to policy_kwargs): copy the caller's
     overrides = {k: dict(v) if isinstance(v, dict) else v for k, v in overrides.items()}
     env_settings = ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {})
-    kwargs: dict[str, Any] = {"learning_starts": max(int(5_000 * scale), 1)}
+    kwargs: dict[str, Any] = scaled_defaults(spec.algo, scale)
     if "target_entropy" in env_settings and spec.env_target_entropy:
         kwargs["target_entropy"] = env_settings["target_entropy"]
     policy_kwargs = dict(spec.policy_kwargs)
     if spec.env_dropout and "dropout_rate" in env_settings:
         policy_kwargs["dropout_rate"] = env_settings["dropout_rate"]
-    if spec.algo == "speq":
-        kwargs["stabilization_freq"] = max(int(10_000 * scale), 1)
-        kwargs["stabilization_steps"] = max(int(75_000 * scale), 1)
     kwargs.update(spec.kwargs)
     if spec.early_stopping is not None:
         stopping = {k: max(int(v * scale), 1) for k, v in spec.early_stopping.items()}
@@ -163,8 +203,9 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     actor = critic_online // int(kw.get("policy_delay", 1))
     critic_phase = 0
     if spec.algo == "speq":
-        freq = int(kw.get("stabilization_freq", max(int(10_000 * scale), 1)))
-        n_updates = int(kw.get("stabilization_steps", max(int(75_000 * scale), 1)))
+        defaults = scaled_defaults("speq", scale)
+        freq = int(kw.get("stabilization_freq", defaults["stabilization_freq"]))
+        n_updates = int(kw.get("stabilization_steps", defaults["stabilization_steps"]))
         phases = phases_due(env_steps, freq, learning_starts, n_updates)
         mode = kw.get("stabilization_updates", "critic")
         critic_phase = phases * n_updates if mode != "actor" else 0

@@ -16,11 +16,11 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_speq import SPEQ, StabilizationCallback
+from sb3_speq import SPEQ, PhaseStats, StabilizationCallback
 
 REFERENCE = Path(__file__).parent / "data" / "refactor_reference.npz"
 #: statistics that measure time, not numbers
-TIMING_KEYS = ("seconds", "val_seconds")
+TIMING_KEYS = ("seconds", "updates_per_second", "val_seconds")
 #: the two runs: Pendulum-v1, 2,000 env steps, phases at 1,000 and 2,000, with and without early stopping
 CASES: dict[str, dict[str, Any]] = {
     "fixed_n": {},
@@ -42,8 +42,8 @@ def run(case: str) -> dict[str, np.ndarray]:
     phases: list[dict[str, float]] = []
 
     class Record(StabilizationCallback):
-        def on_phase_end(self, stats: dict[str, float]) -> None:
-            phases.append({k: v for k, v in stats.items() if k not in TIMING_KEYS})
+        def on_phase_end(self, stats: PhaseStats) -> None:
+            phases.append({k: v for k, v in stats.as_dict().items() if k not in TIMING_KEYS})
 
     model = SPEQ(
         "MlpPolicy",

@@ -10,7 +10,7 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
-from sb3_speq.speq import early_stopping, stabilization
+from sb3_speq.speq import early_stopping, fast_phase
 from sb3_speq.speq.early_stopping import PhaseValidation
 from tests.conftest import tiny_kwargs
 
@@ -47,14 +47,14 @@ def test_validation_set_is_held_out_of_every_training_batch(impl: str, monkeypat
     model = adaptive({"val_fraction": 0.5}, stabilization_impl=impl)
     drawn: list[np.ndarray] = []
     if impl == "fast":
-        original = stabilization.FastStabilization.sample_indices
+        original = fast_phase.FastStabilization.sample_indices
 
         def sample(self, positions=None):  # type: ignore[no-untyped-def]
             rows = original(self, positions)
             drawn.append(rows.numpy() // self.n_envs)
             return rows
 
-        monkeypatch.setattr(stabilization.FastStabilization, "sample_indices", sample)
+        monkeypatch.setattr(fast_phase.FastStabilization, "sample_indices", sample)
     else:
         buffer = model.replay_buffer
         original_get = buffer._get_samples
@@ -128,7 +128,7 @@ def test_a_phase_that_ends_within_the_warm_up(capsys: pytest.CaptureFixture[str]
     assert stats["updates"] == 250 and stats["stopped_early"] == 0.0
     assert np.isnan(stats["val_best"]) and np.isnan(stats["val_best_step"]) and stats["val_checks"] == 4
     line = capsys.readouterr().out.splitlines()[-1]
-    assert "best nan at update nan" in line and "ran all 250" in line and "restored" not in line
+    assert "best none after the warm-up" in line and "ran all 250" in line and "restored" not in line
 
 
 def test_an_improving_phase_runs_to_n(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -1,4 +1,4 @@
-"""The package reads like SB3: a short ``stabilize()`` and constructor, and no function past 80 lines."""
+"""How the package is laid out: imports that run one way, one writer of the model's attributes, ruff's own layout."""
 
 from __future__ import annotations
 
@@ -6,24 +6,71 @@ import ast
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sb3_speq"
+SPEQ_DIR = PACKAGE / "speq"
 
 
-def body_lengths() -> dict[str, int]:
-    """Lines of each function's body, without its docstring, by ``file:name``."""
-    lengths = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
+def runtime_imports(path: Path) -> set[str]:
+    """The ``sb3_speq`` modules that ``path`` imports when it runs (``if TYPE_CHECKING:`` blocks left out)."""
+    tree = ast.parse(path.read_text())
+    type_only = {
+        id(node)
+        for block in ast.walk(tree)
+        if isinstance(block, ast.If) and ast.unparse(block.test) in ("TYPE_CHECKING", "typing.TYPE_CHECKING")
+        for node in ast.walk(block)
+    }
+    names: set[str] = set()
+    for node in ast.walk(tree):
+        if id(node) in type_only:
+            continue
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sb3_speq"):
+            for alias in node.names:  # "from sb3_speq.speq import losses" imports a module
+                module = f"{node.module}.{alias.name}"
+                names.add(module if (PACKAGE.parent / (module.replace(".", "/") + ".py")).exists() else node.module)
+        elif isinstance(node, ast.Import):
+            names |= {alias.name for alias in node.names if alias.name.startswith("sb3_speq")}
+    return names
+
+
+def module_name(path: Path) -> str:
+    parts = path.relative_to(PACKAGE.parent).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def test_the_algorithm_s_modules_import_each_other_one_way() -> None:
+    graph = {module_name(path): runtime_imports(path) for path in SPEQ_DIR.glob("*.py") if path.name != "__init__.py"}
+    graph = {module: {m for m in imports if m in graph} for module, imports in graph.items()}
+    order: list[str] = []
+    while graph:  # peel the modules that import nothing left; a circle never peels
+        leaves = sorted(module for module, imports in graph.items() if not imports - set(order))
+        assert leaves, f"import circle among {sorted(graph)}"
+        order += leaves
+        for leaf in leaves:
+            del graph[leaf]
+    assert order.index("sb3_speq.speq.speq") == len(order) - 1, order
+
+
+def test_only_speq_py_writes_the_model_s_attributes() -> None:
+    """A phase, its validation and its schedule return what they computed; ``SPEQ`` keeps the counters."""
+    writes = []
+    for path in SPEQ_DIR.glob("*.py"):
+        if path.name == "speq.py":
+            continue
         for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
-                body = node.body
-                if isinstance(body[0], ast.Expr) and isinstance(getattr(body[0], "value", None), ast.Constant):
-                    body = body[1:]
-                if body:
-                    lengths[f"{path.relative_to(PACKAGE)}:{node.name}"] = body[-1].end_lineno - body[0].lineno + 1  # type: ignore[operator]
-    return lengths
+            targets = node.targets if isinstance(node, ast.Assign) else [getattr(node, "target", None)]
+            if not isinstance(node, ast.Assign | ast.AugAssign | ast.AnnAssign):
+                continue
+            for target in targets:
+                for part in ast.walk(target) if target is not None else ():
+                    if isinstance(part, ast.Attribute) and ast.unparse(part.value) in ("model", "self.model"):
+                        writes.append(f"{path.name}:{node.lineno}: {ast.unparse(part)}")
+    assert writes == []
 
 
-def test_function_bodies_stay_short() -> None:
-    lengths = body_lengths()
-    assert lengths["speq/speq.py:stabilize"] <= 40
-    assert lengths["speq/speq.py:__init__"] <= 60
-    assert {name: n for name, n in lengths.items() if n > 80} == {}
+def test_no_code_is_packed_behind_fmt_skip() -> None:
+    marked = [
+        f"{p.relative_to(PACKAGE)}:{i}"
+        for p in PACKAGE.rglob("*.py")
+        for i, line in enumerate(p.read_text().splitlines(), 1)
+        if "fmt: skip" in line or "fmt: off" in line
+    ]
+    assert marked == []

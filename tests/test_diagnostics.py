@@ -6,7 +6,7 @@ import torch as th
 
 from sb3_speq import SPEQ
 from sb3_speq.common.diagnostics import q_bias
-from sb3_speq.speq.schedule import StabilizationCallback
+from sb3_speq.speq.callbacks import StabilizationCallback
 
 
 def _model(gamma: float = 0.5) -> SPEQ:
@@ -87,22 +87,29 @@ def test_phase_hook_sees_every_phase_and_replaces_the_default_schedule():
             assert key in stats
 
 
-def test_phase_losses_are_windowed_means():
+@pytest.mark.parametrize(("n_updates", "window"), [(600, 300), (1_200, 500), (7, 3)])
+def test_phase_losses_average_fixed_windows(n_updates: int, window: int) -> None:
+    """critic_loss_start / _end: the first and the last min(500, updates // 2) updates, whatever the blocks."""
     model = SPEQ(
-        "MlpPolicy", "Pendulum-v1", learning_starts=100, stabilization_freq=0, stabilization_impl="reference", seed=0,
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=100,
+        stabilization_freq=0,
+        stabilization_impl="reference",
+        seed=0,
         policy_kwargs={"net_arch": [16]},
-    )  # fmt: skip
+    )
     model.learn(200)
     losses: list[float] = []
-    update = model._critic_update
+    critic_loss = model._critic_loss
 
-    def recording_update(*args, **kwargs):  # type: ignore[no-untyped-def]
-        losses.append(update(*args, **kwargs))
-        return losses[-1]
+    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
+        loss = critic_loss(*args, **kwargs)
+        losses.append(loss.item())
+        return loss
 
-    model._critic_update = recording_update  # type: ignore[method-assign]
-    stats = model.stabilize(600)
-    assert len(losses) == 600
-    # the first window is the first block of 500 updates, the last one the last block (100 here)
-    assert stats["critic_loss_start"] == pytest.approx(np.mean(losses[:500]), rel=1e-5)
-    assert stats["critic_loss_end"] == pytest.approx(np.mean(losses[500:]), rel=1e-5)
+    model._critic_loss = recording  # type: ignore[method-assign]
+    stats = model.stabilize(n_updates)
+    assert len(losses) == n_updates
+    assert stats["critic_loss_start"] == pytest.approx(np.mean(losses[:window]), rel=1e-5)
+    assert stats["critic_loss_end"] == pytest.approx(np.mean(losses[-window:]), rel=1e-5)

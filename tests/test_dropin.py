@@ -17,7 +17,7 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from sb3_speq import SPEQ
 from sb3_speq.presets import make_model
-from sb3_speq.speq import stabilization
+from sb3_speq.speq import fast_phase, phase
 from tests.conftest import tiny_kwargs
 
 
@@ -59,7 +59,7 @@ def test_interrupted_phase_counts_every_applied_update(impl: str, monkeypatch: p
     model.learn(100)
     before = model.critic_updates_stabilization, model.total_gradient_steps
     calls = []
-    target = (stabilization.FastStabilization, "update") if impl == "fast" else (stabilization, "reference_update")
+    target = (fast_phase.FastStabilization, "update") if impl == "fast" else (phase, "reference_update")
     original = getattr(*target)
 
     def interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]

@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
-from sb3_speq.speq import losses, stabilization
+from sb3_speq.speq import fast_phase, losses
 from tests.conftest import tiny_kwargs
 from tests.test_stabilization import same_start, snapshot, trained
 
@@ -68,8 +68,8 @@ def test_failed_compilation_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch)
     def broken(*args: object, **kwargs: object) -> th.Tensor:
         raise RuntimeError("no C++ compiler")
 
-    monkeypatch.setattr(stabilization, "_COMPILED", {"cpu": broken})
-    monkeypatch.setattr(stabilization, "_COMPILE_FAILED", [])
+    monkeypatch.setattr(fast_phase, "_COMPILED", {"cpu": broken})
+    monkeypatch.setattr(fast_phase, "_COMPILE_FAILED", [])
     model = trained()
     model.stabilization_compile = True
     with pytest.warns(UserWarning, match="torch.compile of the phase update failed"):
@@ -80,13 +80,13 @@ def test_failed_compilation_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch)
 
 def test_target_dropout_setting_reaches_the_fast_phase(monkeypatch: pytest.MonkeyPatch) -> None:
     seen: list[tuple[bool, bool]] = []
-    original = stabilization.phase_loss
+    original = fast_phase.phase_loss
 
     def recording(params, target_params, rows, noise, masks, target_masks, *rest):  # type: ignore[no-untyped-def]
         seen.append((masks is not None, target_masks is not None))
         return original(params, target_params, rows, noise, masks, target_masks, *rest)
 
-    monkeypatch.setattr(stabilization, "phase_loss", recording)
+    monkeypatch.setattr(fast_phase, "phase_loss", recording)
     for target_dropout in (True, False):
         model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, stabilization_compile=False,
                                                                policy_kwargs={"target_dropout": target_dropout}))  # fmt: skip

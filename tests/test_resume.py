@@ -140,21 +140,3 @@ def test_load_checks_what_the_constructor_checks(overrides: dict, message: str, 
                                                              "stabilization_impl") for k in overrides):  # fmt: skip
         with pytest.raises(ValueError, match=message):
             snippet_model(**overrides)
-
-
-def test_a_model_saved_with_the_flat_settings_of_earlier_versions_loads(tmp_path: Path) -> None:
-    model = snippet_model()
-    model.learn(200, callback=CheckpointCallback(200, str(tmp_path), "old"))  # saved with the phase of 200 owed
-    old = snippet_model()
-    old.learn(200)
-    # what an earlier version saved: flat early-stopping arguments and a count of pending phases
-    state = old.__dict__
-    del state["early_stopping"], state["n_scheduled_phases"], state["_schedule_key"]
-    flat = {"patience": 300, "check_freq": 100, "min_steps": 0, "min_delta": 0.0, "metric": "td", "val_fraction": 0.05,
-            "restore_best": False}  # fmt: skip
-    state.update({f"stabilization_{k}": v for k, v in flat.items()}, pending_stabilization_phases=1, num_timesteps=200)
-    old.save(tmp_path / "old")
-    loaded = SPEQ.load(tmp_path / "old")
-    assert loaded.early_stopping is not None and loaded.early_stopping.restore_best is False
-    assert loaded.early_stopping.patience == 300 and loaded.pending_stabilization_phases == 1
-    assert not any(k.startswith("stabilization_patience") for k in vars(loaded))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -58,18 +58,28 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
         return {**nan, "n_states": 0.0}
     row_idx, env_idx, mc = (np.concatenate(column) for column in zip(*episodes))
     data = transitions(buffer, row_idx, env_idx)
-    critic, was_training = model.critic, model.critic.training
+    critic = model.critic
+    was_training = critic.training
     critic.set_training_mode(False)
+    parts = []
     try:
         with th.no_grad():
-            parts = [slice(begin, begin + chunk) for begin in range(0, len(row_idx), chunk)]
-            q = th.cat([th.stack(critic(obs_as_tensor(take_rows(data["obs"], part), model.device),  # type: ignore[arg-type]
-                                        th.as_tensor(data["actions"][part], device=model.device, dtype=th.float32)))
-                        for part in parts], dim=1)  # fmt: skip
+            for begin in range(0, len(row_idx), chunk):
+                part = slice(begin, begin + chunk)
+                obs: Any = obs_as_tensor(take_rows(data["obs"], part), model.device)
+                actions = th.as_tensor(data["actions"][part], device=model.device, dtype=th.float32)
+                parts.append(th.stack(critic(obs, actions)))
     finally:
         critic.set_training_mode(was_training)
+    q = th.cat(parts, dim=1)
     q_mean, q_min = q.mean(dim=0).flatten().cpu().numpy(), q.min(dim=0).values.flatten().cpu().numpy()
     mc_mean = float(mc.mean())
     bias = float(q_mean.mean() - mc_mean)
-    return {"q_mean": float(q_mean.mean()), "q_min": float(q_min.mean()), "mc_return": mc_mean, "bias": bias,
-            "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan, "n_states": float(len(row_idx))}  # fmt: skip
+    return {
+        "q_mean": float(q_mean.mean()),
+        "q_min": float(q_min.mean()),
+        "mc_return": mc_mean,
+        "bias": bias,
+        "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan,
+        "n_states": float(len(row_idx)),
+    }

@@ -7,21 +7,53 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+
+from sb3_speq.speq.policies import SPEQPolicy
+
+#: SPEQ's integer arguments and their minimum
+INTEGERS = {
+    "stabilization_freq": 0,
+    "stabilization_steps": 0,
+    "policy_delay": 1,
+    "sample_reuse": 1,
+    "batch_size": 1,
+    "learning_starts": 0,
+}
+#: SPEQ's arguments with a fixed set of values
+CHOICES: dict[str, tuple[Any, ...]] = {
+    "stabilization_impl": ("fast", "reference"),
+    "stabilization_compile": (True, False, "auto"),
+    "stabilization_updates": ("critic", "critic_actor", "actor"),
+    "actor_q_reduction": ("mean", "min"),
+    "exploration": ("sample", "mean"),
+}
 
 
 def check_number(
-    name: str, value: Any, low: float, high: float = math.inf, integer: bool = False, open_low: bool = False
+    name: str,
+    value: Any,
+    low: float,
+    high: float = math.inf,
+    integer: bool = False,
+    open_low: bool = False,
+    open_high: bool = False,
 ) -> None:
     """
-    Raise ``ValueError`` unless ``value`` is a number (an integer if ``integer``) in ``[low, high]``,
-    or ``(low, high]`` if ``open_low``; a ``bool`` is not a number here.
+    Raise ``ValueError`` unless ``value`` is a number (an integer if ``integer``) in ``[low, high]``, the
+    bound left out if ``open_low`` or ``open_high``; a ``bool`` is not a number here.
     """
     kinds = (int, np.integer) if integer else (int, float, np.integer, np.floating)
-    number = isinstance(value, kinds) and not isinstance(value, bool)
-    if number and (value > low if open_low else value >= low) and value <= high:
-        return
+    if isinstance(value, kinds) and not isinstance(value, bool):
+        above = value > low if open_low else value >= low
+        below = value < high if open_high else value <= high
+        if above and below:
+            return
     what = "an integer" if integer else "a number"
-    bounds = f">= {low:g}" if high == math.inf else f"in {'(' if open_low else '['}{low:g}, {high:g}]"
+    if high == math.inf:
+        bounds = f"> {low:g}" if open_low else f">= {low:g}"
+    else:
+        bounds = f"in {'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
     raise ValueError(f"{name} must be {what} {bounds}, got {value!r}")
 
 
@@ -29,3 +61,30 @@ def check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
     """Raise ``ValueError`` unless ``value`` is one of ``choices`` (``True`` is not ``1`` here)."""
     if not any(value is c or (type(value) is type(c) and value == c) for c in choices):
         raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
+
+
+def check_settings(values: dict[str, Any]) -> None:
+    """Check a SPEQ model's settings (its attributes, ``early_stopping`` parsed): ``ValueError`` names the first bad one."""
+    policy = values["policy_class"]
+    if not issubclass(policy, SPEQPolicy):
+        raise ValueError(
+            f"policy must be one of ['CnnPolicy', 'MlpPolicy', 'MultiInputPolicy'] or a SPEQPolicy subclass, got "
+            f"{policy.__name__}: SPEQ needs its dropout critics. A SAC checkpoint cannot be loaded as SPEQ; load it "
+            "with SAC.load(), or train SPEQ from scratch"
+        )
+    for name, low in INTEGERS.items():
+        check_number(name, values[name], low, integer=True)
+    for name, choices in CHOICES.items():
+        check_choice(name, values[name], choices)
+    check_number("tau", values["tau"], 0.0, 1.0)
+    if values["n_target_critics"] is not None:
+        n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
+        name = "n_target_critics (at most policy_kwargs['n_critics'])"
+        check_number(name, values["n_target_critics"], 1, n_critics, integer=True)
+    buffer_class = values["replay_buffer_class"] or ReplayBuffer
+    held_out = issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) and buffer_class.__name__ != "HerReplayBuffer"
+    if values["early_stopping"] is not None and not held_out:
+        raise ValueError(
+            "early_stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out a validation set, "
+            f"got replay_buffer_class={buffer_class.__name__}"
+        )

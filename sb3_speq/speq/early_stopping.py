@@ -13,9 +13,8 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 
 from sb3_speq.common.buffers import take_rows, transitions
-from sb3_speq.speq import losses
 from sb3_speq.speq.checks import check_choice, check_number
-from sb3_speq.speq.losses import NonFiniteLossError
+from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, td_target
 
 if TYPE_CHECKING:
     from sb3_speq.speq.speq import SPEQ
@@ -79,6 +78,33 @@ class EarlyStopping:
         return cls(**value)
 
 
+@dataclass(frozen=True)
+class ValidationStats:
+    """
+    Early stopping's figures for one phase (:attr:`PhaseStats.validation <sb3_speq.speq.phase.PhaseStats>`).
+
+    :param metric: the validation metric
+    :param first: its value before the first update
+    :param best: its best value after the warm-up (NaN: the phase ended within it)
+    :param last: its value at the last check
+    :param best_step: the updates made at the best check (``None``: none after the warm-up)
+    :param checks: the checks made
+    :param stopped_early: whether the phase stopped before N
+    :param restored: whether the critics and targets of the best check were restored
+    :param seconds: wall time spent validating
+    """
+
+    metric: str
+    first: float
+    best: float
+    last: float
+    best_step: int | None
+    checks: int
+    stopped_early: bool
+    restored: bool
+    seconds: float
+
+
 @dataclass
 class PhaseValidation:
     """
@@ -86,12 +112,12 @@ class PhaseValidation:
 
     :param model: the SPEQ model at the start of the phase
     :param settings: the early-stopping settings
-    :param max_updates: the most updates the phase can make (N)
+    :param n_updates: the most updates the phase can make (N)
     """
 
     model: SPEQ
     settings: EarlyStopping
-    max_updates: int
+    n_updates: int
     positions: np.ndarray = field(init=False)
     curve: list[tuple[int, float]] = field(default_factory=list)
     best: float = math.inf
@@ -102,7 +128,8 @@ class PhaseValidation:
     _best_state: list[th.Tensor] | None = None
 
     def __post_init__(self) -> None:
-        start, buffer = time.perf_counter(), self.model.replay_buffer
+        start = time.perf_counter()
+        buffer = self.model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
         filled = buffer.buffer_size if buffer.full else buffer.pos
         drawable = np.arange(filled)
@@ -110,8 +137,8 @@ class PhaseValidation:
             drawable = np.delete(drawable, buffer.pos)
         # the floor, the cap and the fraction count transitions, n_envs per position
         n_envs = buffer.n_envs
-        size = min(max(int(self.settings.val_fraction * len(drawable)), -(-VALIDATION_MIN // n_envs)),
-                   VALIDATION_MAX // n_envs, len(drawable) // 2)  # fmt: skip
+        wanted = max(int(self.settings.val_fraction * len(drawable)), -(-VALIDATION_MIN // n_envs))
+        size = min(wanted, VALIDATION_MAX // n_envs, len(drawable) // 2)
         if size < 1:
             raise RuntimeError(f"early stopping needs at least 2 filled buffer positions, got {len(drawable)}")
         self.positions = np.sort(np.random.choice(drawable, size=size, replace=False))
@@ -121,76 +148,80 @@ class PhaseValidation:
         self.seconds += time.perf_counter() - start
 
     @th.no_grad()
-    def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, th.Tensor | dict[str, th.Tensor]]]:
-        model, n_envs = self.model, buffer.n_envs
+    def _gather(self, buffer: ReplayBuffer | DictReplayBuffer) -> list[dict[str, Any]]:
+        model = self.model
         if getattr(buffer, "n_steps", 1) > 1:  # n-step returns: the targets the phase trains on (SB3's own sampler)
             rng = np.random.get_state()  # its draw of one env per position must not shift the run's stream
-            samples = buffer._get_samples(self.positions, env=model._vec_normalize_env)
+            samples: Any = buffer._get_samples(self.positions, env=model._vec_normalize_env)
             np.random.set_state(rng)
-            obs_all, next_all = samples.observations.cpu().numpy(), samples.next_observations.cpu().numpy()  # type: ignore[union-attr]
-            buffer_actions, rewards = samples.actions.cpu().numpy(), samples.rewards.cpu().numpy()
-            discounts = (samples.discounts * (1 - samples.dones)).cpu().numpy()  # type: ignore[operator]
+            data = {
+                "obs": samples.observations.cpu().numpy(),
+                "next_obs": samples.next_observations.cpu().numpy(),
+                "actions": samples.actions.cpu().numpy(),
+                "rewards": samples.rewards.cpu().numpy(),
+            }
+            discounts = (samples.discounts * (1 - samples.dones)).cpu().numpy()
         else:
-            pos, env = np.repeat(self.positions, n_envs), np.tile(np.arange(n_envs), len(self.positions))
+            pos = np.repeat(self.positions, buffer.n_envs)
+            env = np.tile(np.arange(buffer.n_envs), len(self.positions))
             data = transitions(buffer, pos, env, model._vec_normalize_env)
-            obs_all, next_all, buffer_actions, rewards = data["obs"], data["next_obs"], data["actions"], data["rewards"]
             discounts = model.gamma * (1.0 - data["dones"])
-        chunks, device = [], model.device
-        for start in range(0, len(rewards), _CHUNK):
+        stored = {"buffer_actions": data["actions"], "rewards": data["rewards"], "discounts": discounts.reshape(-1, 1)}
+        chunks = []
+        for start in range(0, len(discounts), _CHUNK):
             part = slice(start, start + _CHUNK)
-            obs, next_obs = (obs_as_tensor(take_rows(array, part), device) for array in (obs_all, next_all))
+            chunk: dict[str, Any] = {k: th.as_tensor(v[part], device=model.device).float() for k, v in stored.items()}
+            chunk["obs"] = obs_as_tensor(take_rows(data["obs"], part), model.device)
+            chunk["next_obs"] = obs_as_tensor(take_rows(data["next_obs"], part), model.device)
             # drawn once per phase: the actor is frozen, so every check sees the same actions
-            next_actions, next_log_prob = model.actor.action_log_prob(next_obs)
-            actions, log_prob = model.actor.action_log_prob(obs)
-            stored = {"buffer_actions": buffer_actions, "rewards": rewards, "discounts": discounts.reshape(-1, 1)}
-            chunks.append({"obs": obs, "next_obs": next_obs, "next_actions": next_actions, "actions": actions,
-                           "next_log_prob": next_log_prob.reshape(-1, 1), "log_prob": log_prob.reshape(-1, 1),
-                           **{key: th.as_tensor(v[part], device=device).float() for key, v in stored.items()}})  # fmt: skip
+            chunk["next_actions"], next_log_prob = model.actor.action_log_prob(chunk["next_obs"])
+            chunk["actions"], log_prob = model.actor.action_log_prob(chunk["obs"])
+            chunk["next_log_prob"] = next_log_prob.reshape(-1, 1)
+            chunk["log_prob"] = log_prob.reshape(-1, 1)
+            chunks.append(chunk)
         return chunks
 
     @th.no_grad()
     def metric(self) -> float:
         """The validation metric now, with dropout off in every critic (modes are restored)."""
-        critic, target, ent_coef = self.model.critic, self.model.critic_target, self.model.current_ent_coef()
-        modes, total, count = (critic.training, target.training), 0.0, 0
+        critic = self.model.critic
+        target = self.model.critic_target
+        ent_coef = self.model.current_ent_coef()
+        modes = (critic.training, target.training)
         critic.set_training_mode(False)
         target.set_training_mode(False)
+        total = 0.0
         try:
             for chunk in self._data:
-                n = chunk["rewards"].shape[0]  # type: ignore[union-attr]
                 if self.settings.metric == "td":
                     next_q = th.stack(target(chunk["next_obs"], chunk["next_actions"]))
-                    target_q = losses.td_target(chunk["rewards"], chunk["discounts"], next_q,  # type: ignore[arg-type]
-                                                chunk["next_log_prob"], ent_coef, None)  # type: ignore[arg-type]  # fmt: skip
-                    value = losses.critic_loss(th.stack(critic(chunk["obs"], chunk["buffer_actions"])), target_q)
+                    target_q = td_target(chunk["rewards"], chunk["discounts"], next_q, chunk["next_log_prob"], ent_coef, None)
+                    value = critic_loss(th.stack(critic(chunk["obs"], chunk["buffer_actions"])), target_q)
                 else:
                     q = th.stack(critic(chunk["obs"], chunk["actions"])).mean(dim=0)
-                    value = (ent_coef * chunk["log_prob"] - q).mean()  # type: ignore[operator]
-                total += float(value) * n
-                count += n
+                    value = (ent_coef * chunk["log_prob"] - q).mean()
+                total += float(value) * len(chunk["rewards"])
         finally:
             critic.set_training_mode(modes[0])
             target.set_training_mode(modes[1])
-        return total / count
+        return total / sum(len(chunk["rewards"]) for chunk in self._data)
 
     def check(self, step: int) -> bool:
         """Record the metric after ``step`` updates of the phase; return whether the phase should stop."""
         start, value = time.perf_counter(), self.metric()
         if not math.isfinite(value):
-            raise NonFiniteLossError(
-                f"held-out validation {self.settings.metric} is {value} in stabilization phase "
-                f"{self.model.n_stabilization_phases + 1} after {step} updates; training stopped (a non-finite reward "
-                "or observation in the buffer?)"
-            )
+            what = f"held-out validation {self.settings.metric}"
+            raise NonFiniteLoss(value, what, f"after {step} updates", " (a non-finite reward or observation in the buffer?)")
         self.curve.append((step, value))
         s = self.settings
         eligible = step >= s.min_steps  # within the warm-up no check can be the best (to restore) or stop the phase
         if eligible and (not math.isfinite(self.best) or self.best - value > s.min_delta * abs(self.best)):
-            self.best, self.best_step = value, step
+            self.best = value
+            self.best_step = step
             if s.restore_best:
                 self._best_state = [p.detach().clone() for p in self._params()]
         self.seconds += time.perf_counter() - start
-        if eligible and step - self.best_step >= s.patience and step < self.max_updates:
+        if eligible and step - self.best_step >= s.patience and step < self.n_updates:
             self.stop_reason = "plateau"
         return self.stop_reason == "plateau"
 
@@ -198,17 +229,24 @@ class PhaseValidation:
         return [*self.model.critic.parameters(), *self.model.critic_target.parameters()]
 
     @th.no_grad()
-    def finish(self, step: int) -> None:
-        """End of the phase: restore the best critics and targets if asked (and if not the last)."""
+    def finish(self, step: int) -> ValidationStats:
+        """End of the phase after ``step`` updates: restore the best critics and targets if asked (and if not the last)."""
         start = time.perf_counter()
-        if self._best_state is not None and self.best_step != step:
-            for param, saved in zip(self._params(), self._best_state):
+        restored = self._best_state is not None and self.best_step != step
+        if restored:
+            for param, saved in zip(self._params(), self._best_state or ()):
                 param.copy_(saved)
-        self._best_state, self.seconds = None, self.seconds + time.perf_counter() - start
-
-    def summary(self) -> dict[str, float]:
-        """``val_first``, ``val_best``, ``val_last``, ``val_best_step``, ``val_checks``, ``stopped_early``, ``val_seconds``."""
-        values, found = [v for _, v in self.curve] or [math.nan], math.isfinite(self.best)
-        return {"val_first": values[0], "val_best": self.best if found else math.nan, "val_last": values[-1],
-                "val_best_step": float(self.best_step) if found else math.nan, "val_checks": float(len(self.curve)),
-                "stopped_early": float(self.stop_reason == "plateau"), "val_seconds": self.seconds}  # fmt: skip
+        self._best_state = None
+        self.seconds += time.perf_counter() - start
+        found = math.isfinite(self.best)
+        return ValidationStats(
+            metric=self.settings.metric,
+            first=self.curve[0][1],
+            best=self.best if found else math.nan,
+            last=self.curve[-1][1],
+            best_step=self.best_step if found else None,
+            checks=len(self.curve),
+            stopped_early=self.stop_reason == "plateau",
+            restored=restored,
+            seconds=self.seconds,
+        )

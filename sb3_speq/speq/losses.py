@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+from collections.abc import Iterable
+
 import torch as th
 
 #: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
@@ -13,7 +16,50 @@ class NonFiniteLossError(RuntimeError):
 
 
 class NonFiniteLoss(Exception):
-    """Raised by an update, before its optimizer step, when its loss (``args[0]``) is NaN or infinite."""
+    """
+    A loss is NaN or infinite (raised before any optimizer step on it); ``train()`` and ``stabilize()`` raise it
+    to the user as :class:`NonFiniteLossError`.
+
+    :param value: the loss
+    :param what: what the loss is (``"critic loss"``, ``"held-out validation td"``)
+    :param where: where in the phase (``"at update 3 of 600"``)
+    :param note: what the user should know besides (``" (on GPU the block up to it was applied)"``)
+    """
+
+    def __init__(self, value: float, what: str = "critic loss", where: str = "", note: str = ""):
+        super().__init__(value, what, where, note)
+        self.value = value
+        self.what = what
+        self.where = where
+        self.note = note
+
+
+def critic_step(
+    loss: th.Tensor,
+    optimizer: th.optim.Optimizer,
+    params: Iterable[th.Tensor],
+    target_params: Iterable[th.Tensor] | None,
+    tau: float,
+    check_finite: bool = True,
+) -> float:
+    """
+    The critics' optimizer step on ``loss`` and, unless ``target_params`` is ``None``, the targets' soft update
+    ``theta' <- (1 - tau) theta' + tau theta``: online training and both phase paths take this step.
+
+    :param check_finite: read the loss and raise :class:`NonFiniteLoss` before stepping if it is not finite
+    :return: the loss's value if it was read, else NaN
+    """
+    value = loss.item() if check_finite else math.nan
+    if check_finite and not math.isfinite(value):
+        raise NonFiniteLoss(value)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    if target_params is not None:
+        with th.no_grad():
+            for target, param in zip(target_params, params):
+                target.lerp_(param, tau)
+    return value
 
 
 def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th.Tensor | None:

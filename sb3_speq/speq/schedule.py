@@ -2,19 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
-from stable_baselines3.common.callbacks import BaseCallback
-
-if TYPE_CHECKING:
-    from sb3_speq.speq.speq import SPEQ
+#: the paper's settings shared by every environment (Appendix A): random steps, F and N
+LEARNING_STARTS = 5_000
+STABILIZATION_FREQ = 10_000
+STABILIZATION_STEPS = 75_000
 
 
 def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: int = 1) -> int:
     """
-    The phases owed after ``num_timesteps`` env steps (summed over envs): one per multiple ``k F`` of ``freq``
-    with ``learning_starts <= k F <= num_timesteps``, none when F or N is 0. Saved state only: a model resumes exactly.
+    The phases due after ``num_timesteps`` env steps (summed over envs): one per multiple ``k F`` of ``freq``
+    with ``learning_starts <= k F <= num_timesteps``, none when F or N is 0.
     """
     if freq <= 0 or n_updates <= 0 or num_timesteps < max(learning_starts, freq):
         return 0
@@ -22,36 +21,48 @@ def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: i
     return max(num_timesteps // freq - first + 1, 0)
 
 
-def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
-    """Every callback of the tree, depth first (``CallbackList``, ``EventCallback`` children, ``callback_on_new_best``)."""
-    if callback is None:
-        return
-    yield callback
-    for child in getattr(callback, "callbacks", None) or ():
-        yield from find_callbacks(child)
-    for name in ("callback", "callback_on_new_best"):
-        child = getattr(callback, name, None)
-        if isinstance(child, BaseCallback):
-            yield from find_callbacks(child)
-
-
-class StabilizationCallback(BaseCallback):
+@dataclass
+class PhaseSchedule:
     """
-    Hears about each stabilization phase that ``learn()`` runs (override :meth:`on_phase_end`), from anywhere
-    in the callback tree; the model runs the schedule, after a step's transition is stored and before its update.
+    The schedule of one run, saved with the model so that a checkpoint resumes exactly. A phase is due at
+    each multiple of F from ``learning_starts`` on; one that is owed when the settings change or a new run
+    starts (a checkpoint taken at a boundary, before its phase) stays owed and runs first.
 
-    :param progress_bar: show a progress bar over each phase's updates (as ``learn(progress_bar=True)`` does)
-    :param verbose: verbosity level (the model's verbosity also prints one line per phase)
+    :param freq: the paper's F (0: no phases)
+    :param learning_starts: no phase before this timestep
+    :param n_updates: the paper's N (0: no phases)
+    :param ran: the phases the schedule ran in this run (``stabilize()`` by hand does not count)
+    :param offset: phases owed besides those due on the grid of F (carried over, or dropped when negative)
     """
 
-    model: SPEQ
+    freq: int
+    learning_starts: int
+    n_updates: int
+    ran: int = 0
+    offset: int = 0
 
-    def __init__(self, progress_bar: bool = False, verbose: int = 0):
-        super().__init__(verbose)
-        self.progress_bar = progress_bar
+    def owed(self, num_timesteps: int) -> int:
+        """The phases owed at ``num_timesteps`` and not run."""
+        return max(self._due(num_timesteps) + self.offset - self.ran, 0)
 
-    def _on_step(self) -> bool:
-        return True
+    def _due(self, num_timesteps: int) -> int:
+        return phases_due(num_timesteps, self.freq, self.learning_starts, self.n_updates)
 
-    def on_phase_end(self, stats: dict[str, float]) -> None:
-        """Called right after each phase, before that env step's online update, with what :meth:`SPEQ.stabilize` returned."""
+    def drop(self, num_timesteps: int) -> None:
+        """Forget the phases owed now (they cannot run: the replay buffer is empty)."""
+        self.offset -= self.owed(num_timesteps)
+
+    def reschedule(self, freq: int, learning_starts: int, n_updates: int, num_timesteps: int) -> None:
+        """New F, ``learning_starts`` or N (load overrides): what is owed stays owed, unless phases are now off."""
+        owed = self.owed(num_timesteps)
+        self.freq = freq
+        self.learning_starts = learning_starts
+        self.n_updates = n_updates
+        if freq <= 0 or n_updates <= 0:
+            owed = 0
+        self.offset = owed + self.ran - self._due(num_timesteps)
+
+    def restart(self, num_timesteps: int) -> None:
+        """A new run from timestep 0 (``learn(reset_num_timesteps=True)``): what was owed at ``num_timesteps`` runs first."""
+        self.offset = self.owed(num_timesteps)
+        self.ran = 0

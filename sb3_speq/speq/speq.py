@@ -12,7 +12,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import maybe_make_env
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
@@ -20,46 +20,24 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayB
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_speq.speq import losses
-from sb3_speq.speq.checks import check_choice, check_number
+from sb3_speq.speq.callbacks import StabilizationCallback, find_callbacks
+from sb3_speq.speq.checks import check_number, check_settings
 from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.losses import NonFiniteLossError, target_subset, td_target
+from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_loss, critic_step, target_subset, td_target
+from sb3_speq.speq.phase import Phase, PhaseStats
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
-from sb3_speq.speq.schedule import StabilizationCallback, find_callbacks, phases_due
-from sb3_speq.speq.stabilization import Phase, record_phase
+from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, PhaseSchedule, phases_due
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
-#: the integer arguments and their minimum, and the arguments with a fixed set of values
-INTEGERS = {"stabilization_freq": 0, "stabilization_steps": 0, "policy_delay": 1, "sample_reuse": 1, "batch_size": 1,
-            "learning_starts": 0}  # fmt: skip
-CHOICES: dict[str, tuple[Any, ...]] = {
-    "stabilization_impl": ("fast", "reference"), "stabilization_compile": (True, False, "auto"),
-    "stabilization_updates": ("critic", "critic_actor", "actor"), "actor_q_reduction": ("mean", "min"),
-    "exploration": ("sample", "mean"),
-}  # fmt: skip
 #: the counters logged under ``speq/`` after each rollout and phase
-COUNTERS = ("total_gradient_steps", "n_stabilization_phases", "critic_updates_online", "critic_updates_stabilization",
-            "actor_updates")  # fmt: skip
-
-
-def check_settings(values: dict[str, Any]) -> None:
-    """Check the constructor's arguments, or a loaded model's attributes: ``ValueError`` names the first bad one."""
-    for name, low in INTEGERS.items():
-        check_number(name, values[name], low, integer=True)
-    for name, choices in CHOICES.items():
-        check_choice(name, values[name], choices)
-    check_number("tau", values["tau"], 0.0, 1.0)
-    if values["n_target_critics"] is not None:
-        n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
-        check_number("n_target_critics (at most policy_kwargs['n_critics'])", values["n_target_critics"], 1, n_critics, True)
-    if EarlyStopping.parse(values["early_stopping"]) is not None:
-        buffer_class = values["replay_buffer_class"] or ReplayBuffer
-        if not issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) or buffer_class.__name__ == "HerReplayBuffer":
-            raise ValueError(
-                f"early_stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out a validation set, "
-                f"got replay_buffer_class={buffer_class.__name__}"
-            )
+COUNTERS = (
+    "total_gradient_steps",
+    "n_stabilization_phases",
+    "critic_updates_online",
+    "critic_updates_stabilization",
+    "actor_updates",
+)
 
 
 class SPEQ(SAC):
@@ -118,10 +96,15 @@ class SPEQ(SAC):
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {  # type: ignore[assignment]
-        "MlpPolicy": MlpPolicy, "CnnPolicy": CnnPolicy, "MultiInputPolicy": MultiInputPolicy
-    }  # fmt: skip
+        "MlpPolicy": MlpPolicy,
+        "CnnPolicy": CnnPolicy,
+        "MultiInputPolicy": MultiInputPolicy,
+    }
     policy: SPEQPolicy
     early_stopping: EarlyStopping | None
+    #: when the phases run; saved with the model
+    phase_schedule: PhaseSchedule
+    _warned_fallback: bool
     #: the StabilizationCallbacks of the current learn(), told about each phase
     _phase_listeners: list[StabilizationCallback]
 
@@ -131,7 +114,7 @@ class SPEQ(SAC):
         env: GymEnv | str,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
-        learning_starts: int = 5_000,
+        learning_starts: int = LEARNING_STARTS,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float = 0.99,
@@ -148,8 +131,8 @@ class SPEQ(SAC):
         use_sde: bool = False,
         sde_sample_freq: int = -1,
         use_sde_at_warmup: bool = False,
-        stabilization_freq: int = 10_000,
-        stabilization_steps: int = 75_000,
+        stabilization_freq: int = STABILIZATION_FREQ,
+        stabilization_steps: int = STABILIZATION_STEPS,
         stabilization_impl: str = "fast",
         stabilization_compile: bool | str = "auto",
         stabilization_updates: str = "critic",
@@ -167,44 +150,69 @@ class SPEQ(SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        check_settings(locals())
-        if isinstance(policy, type) and not issubclass(policy, SPEQPolicy):
-            raise ValueError(
-                f"policy must be one of {sorted(self.policy_aliases)} or a SPEQPolicy subclass, got {policy.__name__}: "
-                "SPEQ needs its dropout critics. A SAC checkpoint cannot be loaded as SPEQ; load it with SAC.load(), "
-                "or train SPEQ from scratch"
-            )
-        env = maybe_make_env(env, verbose) if isinstance(env, str) else env
+        env = maybe_make_env(env, verbose)
         if env is not None and not isinstance(env.action_space, spaces.Box):
             raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {env.action_space!r}")
-        self.stabilization_freq, self.stabilization_steps = int(stabilization_freq), int(stabilization_steps)
-        self.stabilization_impl, self.stabilization_compile = stabilization_impl, stabilization_compile
-        self.stabilization_updates, self.policy_delay, self.sample_reuse = stabilization_updates, policy_delay, sample_reuse
-        self.actor_q_reduction, self.n_target_critics = actor_q_reduction, n_target_critics
-        self.exploration, self.early_stopping = exploration, EarlyStopping.parse(early_stopping)
-        # saved with the model: the phases the schedule ran in this run and the (F, learning_starts, N)
-        # it ran them for, and the accounting (the paper's Table 1 counts each network update once)
-        self._schedule_key = (self.stabilization_freq, learning_starts, self.stabilization_steps)
-        self.n_scheduled_phases = self.n_stabilization_phases = self.actor_updates = 0
-        self.critic_updates_online = self.critic_updates_stabilization = 0
+        self.stabilization_freq = stabilization_freq
+        self.stabilization_steps = stabilization_steps
+        self.stabilization_impl = stabilization_impl
+        self.stabilization_compile = stabilization_compile
+        self.stabilization_updates = stabilization_updates
+        self.policy_delay = policy_delay
+        self.sample_reuse = sample_reuse
+        self.actor_q_reduction = actor_q_reduction
+        self.n_target_critics = n_target_critics
+        self.exploration = exploration
+        self.early_stopping = early_stopping  # type: ignore[assignment]  # parsed in _setup_model
+        # the accounting (Table 1 counts each network update once); the settings are checked in _setup_model
+        self.n_stabilization_phases = 0
+        self.critic_updates_online = 0
+        self.critic_updates_stabilization = 0
+        self.actor_updates = 0
         super().__init__(
-            policy, env, learning_rate=learning_rate, buffer_size=buffer_size, learning_starts=learning_starts,
-            batch_size=batch_size, tau=tau, gamma=gamma, train_freq=train_freq, gradient_steps=gradient_steps,
-            action_noise=action_noise, replay_buffer_class=replay_buffer_class, replay_buffer_kwargs=replay_buffer_kwargs,
-            optimize_memory_usage=optimize_memory_usage, n_steps=n_steps, ent_coef=ent_coef,
-            target_update_interval=target_update_interval, target_entropy=target_entropy, use_sde=use_sde,
-            sde_sample_freq=sde_sample_freq, use_sde_at_warmup=use_sde_at_warmup, stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log, policy_kwargs=policy_kwargs, verbose=verbose, seed=seed, device=device,
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=buffer_size,
+            learning_starts=learning_starts,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            action_noise=action_noise,
+            replay_buffer_class=replay_buffer_class,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            optimize_memory_usage=optimize_memory_usage,
+            n_steps=n_steps,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            use_sde=use_sde,
+            sde_sample_freq=sde_sample_freq,
+            use_sde_at_warmup=use_sde_at_warmup,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
             _init_setup_model=False,
-        )  # fmt: skip
+        )
         if _init_setup_model:
             self._setup_model()
 
     def _check_schedule(self, env: VecEnv) -> None:
-        """F must not be crossed twice by one rollout, or phases would be skipped."""
+        """One rollout must not cross F twice, or phases would run late and in pairs."""
+        if not (self.stabilization_freq and self.stabilization_steps):
+            return
         freq: Any = self.train_freq  # a TrainFreq once the model is set up
-        per_rollout = freq.frequency * env.num_envs if freq.unit == TrainFrequencyUnit.STEP else 0
-        if self.stabilization_freq and self.stabilization_freq < per_rollout:
+        if freq.unit != TrainFrequencyUnit.STEP:
+            raise ValueError(
+                f"train_freq must count steps when phases run (stabilization_freq={self.stabilization_freq}): an "
+                f"episode can cross several multiples of F, got train_freq={tuple(freq)}"
+            )
+        if self.stabilization_freq < freq.frequency * env.num_envs:
             raise ValueError(
                 f"stabilization_freq must be >= train_freq steps x n_envs ({freq.frequency} x {env.num_envs}), "
                 f"got {self.stabilization_freq}"
@@ -219,6 +227,16 @@ class SPEQ(SAC):
     def total_gradient_steps(self) -> int:
         """Gradient steps as the paper's Table 1 counts them: ``n_critics`` per critic update, one per actor update."""
         return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
+
+    @property
+    def n_scheduled_phases(self) -> int:
+        """The phases the schedule ran in this run (``stabilize()`` by hand does not count)."""
+        return self.phase_schedule.ran
+
+    @property
+    def pending_stabilization_phases(self) -> int:
+        """Phases the schedule owes at ``num_timesteps`` and has not run (a checkpoint or a stop at a boundary)."""
+        return self.phase_schedule.owed(self.num_timesteps)
 
     def current_ent_coef(self) -> th.Tensor:
         """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
@@ -240,16 +258,18 @@ class SPEQ(SAC):
         logs: dict[str, list[float]] = {"ent_coef": [], "critic_loss": [], "actor_loss": [], "ent_coef_loss": []}
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
+            polyak = gradient_step % self.target_update_interval == 0
+            targets = self.critic_target.parameters() if polyak else None
             for _ in range(self.sample_reuse):
                 if self.use_sde:
                     self.actor.reset_noise()
                 logs["ent_coef"].append(self.current_ent_coef().item())
-                polyak = gradient_step % self.target_update_interval == 0
-                logs["critic_loss"].append(self._critic_update(replay_data, polyak=polyak))
-                if not np.isfinite(logs["critic_loss"][-1]):
-                    raise NonFiniteLossError(
-                        f"online critic loss is {logs['critic_loss'][-1]} at timestep {self.num_timesteps}"
-                    )
+                loss = self._critic_loss(replay_data)
+                try:
+                    value = critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
+                except NonFiniteLoss as error:
+                    raise NonFiniteLossError(f"online critic loss is {error.value} at timestep {self.num_timesteps}") from None
+                logs["critic_loss"].append(value)
                 self.critic_updates_online += 1
                 if self.critic_updates_online % self.policy_delay == 0:
                     self._actor_update(replay_data, logs)
@@ -263,27 +283,18 @@ class SPEQ(SAC):
                 self.logger.record(f"train/{key}", np.mean(values))
         self._record_counters()
 
-    def _critic_update(self, replay_data: ReplayBufferSamples, check_finite: bool = True, polyak: bool = False) -> float:
-        """One SAC critic update and, if ``polyak``, the targets' step; both skipped on a non-finite loss (returned)."""
+    def _critic_loss(self, replay_data: ReplayBufferSamples) -> th.Tensor:
+        """SAC's critic loss on a batch (SPEQ's critics, RedQ's target subset), online and in the reference phase."""
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
-        ent_coef = self.current_ent_coef()
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
             next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
             subset = target_subset(next_q.shape[0], self.n_target_critics, next_q.device)
             discount = (1 - replay_data.dones) * discounts
-            target_q = td_target(replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), ent_coef, subset)
-        loss = losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
-        value = loss.item()
-        if check_finite and not np.isfinite(value):
-            return value
-        self.critic.optimizer.zero_grad()
-        loss.backward()
-        self.critic.optimizer.step()
-        if polyak:
-            with th.no_grad():  # SB3's polyak_update, as one foreach kernel
-                th._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()), self.tau)
-        return value
+            target_q = td_target(
+                replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), self.current_ent_coef(), subset
+            )
+        return critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
 
     def _actor_update(self, replay_data: ReplayBufferSamples, logs: dict[str, list[float]] | None = None) -> None:
         """One SAC actor update and, when alpha is learned, one entropy-coefficient update; losses go to ``logs``."""
@@ -308,7 +319,7 @@ class SPEQ(SAC):
         self.actor.optimizer.step()
         self.actor_updates += 1
 
-    def stabilize(self, n_updates: int, progress_bar: bool = False) -> dict[str, float]:
+    def stabilize(self, n_updates: int, progress_bar: bool = False) -> PhaseStats:
         """
         One offline stabilization phase: ``n_updates`` critic updates on the replay buffer as it stands,
         actor and alpha frozen, targets Polyak-updated after each, the critics' optimizer shared with
@@ -316,7 +327,7 @@ class SPEQ(SAC):
 
         :param n_updates: number of critic updates (the paper's N)
         :param progress_bar: show a progress bar over the updates
-        :return: the phase's statistics, logged as ``speq/phase_*`` (listed in docs/speq.md)
+        :return: what the phase did, logged as ``speq/phase_*`` (listed in docs/speq.md)
         """
         check_number("n_updates", n_updates, 0, integer=True)
         if self.replay_buffer is None or self.replay_buffer.size() == 0:
@@ -325,42 +336,47 @@ class SPEQ(SAC):
             # a model loaded (or built) without learn(): SB3 configures the logger in learn()
             self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "SPEQ"))
         if n_updates == 0:  # nothing to do is not a phase
-            keys = ("critic_loss_start", "critic_loss_end", "q_bias_before", "q_bias_after", "normalized_q_bias_before",
-                    "normalized_q_bias_after", "mc_return")  # fmt: skip
-            return {"updates": 0.0, "seconds": 0.0, "compiled": 0.0, **dict.fromkeys(keys, float("nan"))}
-        stats = Phase(self, n_updates, progress_bar).run()
-        record_phase(self, stats, n_updates)
+            return PhaseStats.empty()
+        phase = Phase(self, n_updates, self.n_stabilization_phases + 1, progress_bar)
+        if phase.fallback is not None and self.verbose >= 1 and not self._warned_fallback:
+            print(f"SPEQ: stabilization uses the reference path ({phase.fallback})")
+            self._warned_fallback = True
+        try:
+            stats = phase.run()
+        except NonFiniteLoss as error:
+            where = f"in stabilization phase {phase.number} {error.where}"
+            raise NonFiniteLossError(f"{error.what} is {error.value} {where}; training stopped{error.note}") from None
+        finally:  # what was applied counts, even on an error or Ctrl-C
+            if self.stabilization_updates != "actor":
+                self.critic_updates_stabilization += phase.applied
+        self.n_stabilization_phases += 1
+        stats.record(self.logger)
+        self._record_counters()
+        if self.verbose >= 1:
+            print(stats.describe(phase.number, self.num_timesteps, n_updates))
         return stats
-
-    @property
-    def pending_stabilization_phases(self) -> int:
-        """Phases the schedule owes at ``num_timesteps`` and has not run (a checkpoint or a stop at a boundary)."""
-        key = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
-        if key != self._schedule_key:  # F, learning_starts or N changed (load overrides): keep what is owed
-            owed = max(phases_due(self.num_timesteps, *self._schedule_key) - self.n_scheduled_phases, 0)
-            due = phases_due(self.num_timesteps, *key)
-            self.n_scheduled_phases, self._schedule_key = due - min(owed, due), key
-        return phases_due(self.num_timesteps, *key) - self.n_scheduled_phases
 
     def _run_scheduled_phases(self) -> None:
         """Run the phases due at ``num_timesteps``; tell each :class:`StabilizationCallback` of ``learn()``."""
-        while self.pending_stabilization_phases > 0:
+        schedule = self.phase_schedule
+        while schedule.owed(self.num_timesteps) > 0:
             if self.replay_buffer is None or self.replay_buffer.size() == 0:
                 warnings.warn(
-                    f"SPEQ: {self.pending_stabilization_phases} pending stabilization phase(s) dropped: the replay "
+                    f"SPEQ: {schedule.owed(self.num_timesteps)} pending stabilization phase(s) dropped: the replay "
                     "buffer is empty (load it with load_replay_buffer() before learn() to run them)"
                 )
-                self.n_scheduled_phases += self.pending_stabilization_phases
+                schedule.drop(self.num_timesteps)
                 return
             stats = self.stabilize(self.stabilization_steps, progress_bar=self._phase_progress_bar)
-            self.n_scheduled_phases += 1
+            schedule.ran += 1
             for listener in self._phase_listeners:
                 listener.on_phase_end(stats)
 
     def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
         callback = super()._init_callback(callback, progress_bar)
-        # the model runs the schedule; every StabilizationCallback in the tree hears about each phase
-        self._phase_listeners = [c for c in find_callbacks(callback) if isinstance(c, StabilizationCallback)]
+        # the model runs the schedule; every StabilizationCallback in the tree hears about each phase, once
+        found = [c for c in find_callbacks(callback) if isinstance(c, StabilizationCallback)]
+        self._phase_listeners = list({id(c): c for c in found}.values())
         self._phase_progress_bar = progress_bar or any(c.progress_bar for c in self._phase_listeners)
         return callback
 
@@ -382,9 +398,10 @@ class SPEQ(SAC):
         progress_bar: bool = False,
     ) -> SelfSPEQ:
         if reset_num_timesteps:
-            # a new run counts from step 0 (as SB3 is about to); the phases owed when the last one stopped
-            # (RL Zoo's -i resets) run first
-            self.n_scheduled_phases, self.num_timesteps = -self.pending_stabilization_phases, 0
+            # a new run counts from step 0 (as SB3 is about to); a phase owed when the last run stopped (a
+            # checkpoint at a boundary, continued with RL Zoo's -i) runs first
+            self.phase_schedule.restart(self.num_timesteps)
+            self.num_timesteps = 0
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _sample_action(
@@ -407,35 +424,35 @@ class SPEQ(SAC):
 
     def _setup_model(self) -> None:
         # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
-        self._migrate_saved_state()
-        check_settings(vars(self))
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
+        check_settings(vars(self))
+        settings = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
+        if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
+            self.phase_schedule = PhaseSchedule(*settings, ran=phases_due(self.num_timesteps, *settings))
+        else:  # a loaded model: its overrides keep the phases it owes
+            self.phase_schedule.reschedule(*settings, self.num_timesteps)
         super()._setup_model()
         if self.env is not None:
             self._check_schedule(self.env)
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
-        self._phase_listeners = []
-        self._phase_progress_bar = self._warned_fallback = False
+        self._phase_listeners: list[StabilizationCallback] = []
+        self._phase_progress_bar = False
+        self._warned_fallback = False
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
             # SB3's Adam for log(alpha), as one fused kernel (same update rule)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
 
-    def _migrate_saved_state(self) -> None:
-        """A model saved by an earlier version: its flat early-stopping settings and pending phases."""
-        state = self.__dict__
-        if "stabilization_patience" in state:
-            names = ("patience", "check_freq", "min_steps", "min_delta", "metric", "val_fraction", "restore_best")
-            flat = {name: state.pop(f"stabilization_{name}") for name in names}
-            self.early_stopping = None if flat["patience"] is None else EarlyStopping(**flat)
-        if "pending_stabilization_phases" in state:
-            self._schedule_key = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
-            due = phases_due(self.num_timesteps, *self._schedule_key)
-            self.n_scheduled_phases = due - state.pop("pending_stabilization_phases")
-
     @classmethod
-    def load(cls: type[SelfSPEQ], path: str | Path | Any, env: GymEnv | None = None, device: th.device | str = "auto",
-             custom_objects: dict[str, Any] | None = None, print_system_info: bool = False, force_reset: bool = True,
-             **kwargs: Any) -> SelfSPEQ:  # fmt: skip
+    def load(
+        cls: type[SelfSPEQ],
+        path: str | Path | Any,
+        env: GymEnv | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfSPEQ:
         """SB3's ``load``; overrides must be constructor arguments and are checked as the constructor checks them."""
         unknown = sorted(set(kwargs) - _init_arguments(cls))
         if unknown:

@@ -37,8 +37,11 @@ def register() -> None:
     manager = exp_manager.ExperimentManager
     if not getattr(manager, "_sb3_speq_patched", False):
         manager.__init__ = _default_config(manager.__init__)  # type: ignore[method-assign]
-        for name, replacement in [("objective", _objective), ("hyperparameters_optimization", _optimize),
-                                  ("read_hyperparameters", _read_hyperparameters)]:  # fmt: skip
+        for name, replacement in [
+            ("objective", _objective),
+            ("hyperparameters_optimization", _optimize),
+            ("read_hyperparameters", _read_hyperparameters),
+        ]:
             setattr(manager, name, _for_speq(getattr(manager, name), replacement))
         manager._sb3_speq_patched = True  # type: ignore[attr-defined]
 
@@ -128,14 +131,19 @@ def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
 
 def _objective(self: Any, objective: Any, trial: Any) -> float:
     """The sampler learns the YAML's ``policy_kwargs`` (merged, not replaced), the budget and the ``-params`` keys."""
+    from sb3_speq.speq.schedule import LEARNING_STARTS
     from sb3_speq.zoo import hyperparams_opt
 
     custom, config = dict(self.custom_hyperparams or {}), self._hyperparams
     pinned = set(custom)
     if "dropout_rate" in (custom.get("policy_kwargs") or {}):  # a dict, or the string RL Zoo evaluates later
         pinned.add("dropout_rate")
-    experiment = {"n_timesteps": int(self.n_timesteps), "learning_starts": int(config.get("learning_starts", 5_000)),
-                  "stabilization_freq": config.get("stabilization_freq"),
-                  "early_stopping": _as_dict(config.get("early_stopping")), "pinned": pinned}  # fmt: skip
+    experiment = {
+        "n_timesteps": int(self.n_timesteps),
+        "learning_starts": int(config.get("learning_starts", LEARNING_STARTS)),
+        "stabilization_freq": config.get("stabilization_freq"),
+        "early_stopping": _as_dict(config.get("early_stopping")),
+        "pinned": pinned,
+    }
     with hyperparams_opt.sampling(dict(config.get("policy_kwargs") or {}), experiment):
         return objective(self, trial)

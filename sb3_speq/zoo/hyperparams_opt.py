@@ -10,6 +10,8 @@ from typing import Any
 
 import optuna
 
+from sb3_speq.speq.schedule import LEARNING_STARTS
+
 #: the configured ``policy_kwargs`` of the trial being sampled (set around RL Zoo's objective)
 BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("BASE_POLICY_KWARGS", default=None)
 #: the trial's ``n_timesteps``, ``learning_starts``, ``early_stopping`` and the keys pinned with ``-params``
@@ -76,7 +78,7 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
     if "stabilization_freq" in hyperparams:
         hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)
     freq = hyperparams.get("stabilization_freq", experiment.get("stabilization_freq"))
-    learning_starts = int(experiment.get("learning_starts", 5_000))
+    learning_starts = int(experiment.get("learning_starts", LEARNING_STARTS))
     if n_timesteps and freq and freq > 0 and n_timesteps // freq * freq < max(learning_starts, freq):
         warnings.warn(
             f"SPEQ trial {trial.number}: stabilization_freq={freq} with learning_starts={learning_starts} runs no "

@@ -52,7 +52,7 @@ def open_storage(
         Path(url).parent.mkdir(parents=True, exist_ok=True)  # as RL Zoo does for its own journal files
         return optuna.storages.JournalStorage(JournalFileBackend(url))
     import sqlalchemy
-    from sqlalchemy.exc import ArgumentError, DBAPIError, IntegrityError, NoSuchModuleError, ProgrammingError
+    from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
 
     try:
         parsed = sqlalchemy.engine.make_url(url)
@@ -71,20 +71,31 @@ def open_storage(
         engine.connect().close()
     except DBAPIError as error:
         message = str(error.orig).strip().splitlines()[0] if error.orig is not None else str(error)
-        if parsed.get_backend_name() == "sqlite":
-            reason = f"the database file {parsed.database} cannot be opened"
-        elif "password" in message or "authentication" in message:
-            reason = f"the server refused the credentials of user {parsed.username!r}"
-        elif "resolve" in message:
-            reason = f"the host {parsed.host!r} cannot be resolved"
-        elif "timeout" in message.lower():
-            reason = f"the server did not answer within the connect timeout ({parsed.query['connect_timeout']} s)"
-        else:
-            reason = "the server cannot be reached (is it running, and is the port open?)"
-        raise StorageError(f"storage {shown}: {reason}: {message}") from None
+        raise StorageError(f"storage {shown}: {_unreachable(parsed, message)}: {message}") from None
     finally:
         engine.dispose()
-    url = parsed.render_as_string(hide_password=False)
+    return _rdb_storage(parsed.render_as_string(hide_password=False), heartbeat_interval, grace_period, max_retry)
+
+
+def _unreachable(url: Any, message: str) -> str:
+    """Why the server of ``url`` (a SQLAlchemy URL) did not take a connection, from its driver's ``message``."""
+    if url.get_backend_name() == "sqlite":
+        return f"the database file {url.database} cannot be opened"
+    if "password" in message or "authentication" in message:
+        return f"the server refused the credentials of user {url.username!r}"
+    if "resolve" in message:
+        return f"the host {url.host!r} cannot be resolved"
+    if "timeout" in message.lower():
+        return f"the server did not answer within the connect timeout ({url.query['connect_timeout']} s)"
+    return "the server cannot be reached (is it running, and is the port open?)"
+
+
+def _rdb_storage(
+    url: str, heartbeat_interval: int | None, grace_period: int | None, max_retry: int | None
+) -> optuna.storages.RDBStorage:
+    """Optuna's storage on a server that answers; its tables created safely by workers that start at once."""
+    from sqlalchemy.exc import IntegrityError, ProgrammingError
+
     kwargs: dict[str, Any] = {"heartbeat_interval": heartbeat_interval, "grace_period": grace_period}
     if heartbeat_interval and hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # Optuna >= 4.9
         kwargs["heartbeat_stale_trial_callback"] = optuna.storages.RetryHeartbeatStaleTrialCallback(max_retry=max_retry)
