@@ -284,3 +284,38 @@ def test_no_training_on_the_slot_sb3_never_samples() -> None:
     validation = PhaseValidation(model, model.early_stopping, 10_000)
     assert buffer.pos not in validation.train_positions and buffer.pos not in validation.positions
     assert len(validation.train_positions) + len(validation.positions) == buffer.buffer_size - 1
+
+
+def converged(**stopping: object) -> SPEQ:
+    return adaptive({"metric": "converged", **stopping})
+
+
+def test_the_convergence_rule_stops_a_long_phase_on_a_small_buffer_well_before_n() -> None:
+    model = converged(tolerance=0.05, patience=500, check_freq=250)
+    critics = [p.detach().clone() for p in model.critic.parameters()]
+    stats = model.stabilize(20_000)
+    assert stats.validation is not None and stats.validation.metric == "converged"
+    assert stats.validation.stopped_early and stats.updates < 10_000
+    assert stats.updates % 250 == 0 and stats.validation.last < 0.05
+    assert not stats.validation.restored  # the critics at the stop are the phase's result
+    assert any(not th.equal(a, b) for a, b in zip(critics, model.critic.parameters()))
+    assert model.critic_updates_stabilization == stats.updates
+
+
+def test_the_convergence_rule_never_stops_inside_its_warm_up() -> None:
+    # every check is under a tolerance of 1.0: the rule would stop at its first chance
+    model = converged(tolerance=1.0, patience=1, check_freq=100, min_steps=1_000)
+    stats = model.stabilize(5_000)
+    assert stats.updates == 1_000 and stats.validation is not None and stats.validation.stopped_early
+    assert stats.validation.checks == 10  # 100, 200, ..., 1,000: none before the warm-up ended stopped it
+
+
+def test_the_convergence_rule_runs_all_n_when_the_critics_keep_moving() -> None:
+    model = converged(tolerance=1e-9, patience=100, check_freq=100)
+    stats = model.stabilize(600)
+    assert stats.updates == 600 and stats.validation is not None and not stats.validation.stopped_early
+
+
+def test_the_tolerance_is_checked() -> None:
+    with pytest.raises(ValueError, match=r"early_stopping.tolerance must be a number > 0, got 0"):
+        early_stopping.EarlyStopping(patience=10, metric="converged", tolerance=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -88,3 +89,19 @@ def check_settings(values: dict[str, Any]) -> None:
             "early_stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out a validation set, "
             f"got replay_buffer_class={buffer_class.__name__}"
         )
+
+
+def init_arguments(cls: type) -> set[str]:
+    """
+    The named arguments of ``cls``'s constructor: over its MRO, up to the first ``__init__`` that takes no
+    ``**kwargs`` (a subclass that adds one argument and passes the rest on takes SPEQ's too).
+    """
+    names: set[str] = set()
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        parameters = inspect.signature(vars(klass)["__init__"]).parameters.values()
+        names |= {p.name for p in parameters if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
+        if all(p.kind is not p.VAR_KEYWORD for p in parameters):
+            break
+    return names - {"self"}

@@ -1,4 +1,4 @@
-"""Adaptive stabilization (not in the paper; docs/adaptive.md): its settings and one phase's validation."""
+"""Adaptive stabilization (not in the paper; docs/adaptive.md): its settings and the checks of one phase."""
 
 from __future__ import annotations
 
@@ -13,13 +13,16 @@ from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 
 from sb3_speq.common.buffers import take_rows, transitions
+from sb3_speq.speq import losses
 from sb3_speq.speq.checks import check_choice, check_number
-from sb3_speq.speq.losses import NonFiniteLoss, critic_loss, td_target
+from sb3_speq.speq.losses import NonFiniteLoss, td_target
 
 if TYPE_CHECKING:
     from sb3_speq.speq.speq import SPEQ
 
-METRICS = ("td", "policy")
+METRICS = ("td", "policy", "converged")
+#: the convergence rule's probe batch: buffer transitions whose values are followed through the phase
+PROBE_SIZE = 4_096
 #: the validation set holds at least this many transitions (5 batches of 256, as the authors' code)
 VALIDATION_MIN = 1_280
 #: and at most this many, which keeps a check cheap next to the updates between two checks
@@ -31,18 +34,25 @@ _CHUNK = 8_192
 @dataclass(frozen=True)
 class EarlyStopping:
     """
-    Adaptive stabilization (not in the paper): stop a phase once its held-out validation metric has
-    not improved for ``patience`` updates; N stays the maximum. ``SPEQ(..., early_stopping=...)``
-    takes it or a dict of its fields.
+    Adaptive stabilization (not in the paper): stop a phase before N updates, N staying the maximum.
+    ``SPEQ(..., early_stopping=...)`` takes it or a dict of its fields. Two rules:
 
-    :param patience: stop after this many updates without improvement
-    :param check_freq: updates between two checks of the validation metric
+    - ``metric="td"`` or ``"policy"``: stop once a held-out validation metric has not improved for
+      ``patience`` updates, and restore the critics of its best check;
+    - ``metric="converged"``: stop once the critics have converged, when their values on a fixed probe
+      batch of the buffer have moved by less than ``tolerance`` (relative) between checks for
+      ``patience`` updates; nothing is held out, nothing restored.
+
+    :param patience: stop after this many updates without improvement (``"converged"``: under the tolerance)
+    :param check_freq: updates between two checks
     :param min_steps: a warm-up: no stop within it, and no check within it can be the best
-    :param min_delta: the relative improvement that counts: ``best - value > min_delta * |best|``
-    :param metric: ``"td"`` (the critics' TD error against the phase's own target) or ``"policy"``
-        (the policy loss, as the authors' code), on the validation set
-    :param val_fraction: share of the buffer held out (1,280 to 20,000 transitions, at most half)
-    :param restore_best: restore the critics and targets of the best check when a phase ends
+    :param min_delta: (td, policy) the relative improvement that counts: ``best - value > min_delta * |best|``
+    :param metric: ``"td"`` (the critics' TD error against the phase's own target), ``"policy"`` (the policy
+        loss, as the authors' code), both on the validation set, or ``"converged"``
+    :param val_fraction: (td, policy) share of the buffer held out (1,280 to 20,000 transitions, at most half)
+    :param restore_best: (td, policy) restore the critics and targets of the best check when a phase ends
+    :param tolerance: (converged) the relative change of the probe batch's values between two checks,
+        ``mean |Q_k - Q_(k-1)| / mean |Q_k|``, under which the critics count as converged
     """
 
     patience: int
@@ -52,6 +62,7 @@ class EarlyStopping:
     metric: str = "td"
     val_fraction: float = 0.05
     restore_best: bool = True
+    tolerance: float = 0.01
 
     def __post_init__(self) -> None:
         check_number("early_stopping.patience", self.patience, 1, integer=True)
@@ -61,6 +72,7 @@ class EarlyStopping:
         check_number("early_stopping.val_fraction", self.val_fraction, 0, 0.5, open_low=True)
         check_choice("early_stopping.metric", self.metric, METRICS)
         check_choice("early_stopping.restore_best", self.restore_best, (True, False))
+        check_number("early_stopping.tolerance", self.tolerance, 0, open_low=True)
 
     @classmethod
     def parse(cls, value: EarlyStopping | dict[str, Any] | None) -> EarlyStopping | None:
@@ -196,7 +208,7 @@ class PhaseValidation:
                 if self.settings.metric == "td":
                     next_q = th.stack(target(chunk["next_obs"], chunk["next_actions"]))
                     target_q = td_target(chunk["rewards"], chunk["discounts"], next_q, chunk["next_log_prob"], ent_coef, None)
-                    value = critic_loss(th.stack(critic(chunk["obs"], chunk["buffer_actions"])), target_q)
+                    value = losses.critic_loss(th.stack(critic(chunk["obs"], chunk["buffer_actions"])), target_q)
                 else:
                     q = th.stack(critic(chunk["obs"], chunk["actions"])).mean(dim=0)
                     value = (ent_coef * chunk["log_prob"] - q).mean()
@@ -250,3 +262,93 @@ class PhaseValidation:
             restored=restored,
             seconds=self.seconds,
         )
+
+
+class ConvergenceCheck:
+    """
+    One phase's convergence rule (``metric="converged"``): every ``check_freq`` updates, the mean absolute
+    change of the critics' values (dropout off, mean over critics) on a fixed probe batch of the buffer since
+    the last check, relative to their mean magnitude. The phase trains on the whole buffer.
+
+    :param model: the SPEQ model at the start of the phase
+    :param settings: the early-stopping settings
+    :param n_updates: the most updates the phase can make (N)
+    """
+
+    #: the phase draws from every position
+    train_positions = None
+
+    def __init__(self, model: SPEQ, settings: EarlyStopping, n_updates: int):
+        start = time.perf_counter()
+        self.model = model
+        self.settings = settings
+        self.n_updates = n_updates
+        buffer = model.replay_buffer
+        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
+        filled = buffer.buffer_size if buffer.full else buffer.pos
+        pos = np.random.randint(0, filled, size=min(PROBE_SIZE, filled * buffer.n_envs))
+        env = np.random.randint(0, buffer.n_envs, size=len(pos))
+        data = transitions(buffer, pos, env, model._vec_normalize_env)
+        self._obs = obs_as_tensor(data["obs"], model.device)
+        self._actions = th.as_tensor(data["actions"], device=model.device).float().reshape(len(pos), -1)
+        self._values: th.Tensor | None = None
+        self.curve: list[tuple[int, float]] = []
+        self._under_since: int | None = None
+        self._last_step = 0
+        self.stopped = False
+        self.seconds = time.perf_counter() - start
+
+    @th.no_grad()
+    def check(self, step: int) -> bool:
+        """Measure the change after ``step`` updates of the phase; return whether the phase should stop."""
+        start = time.perf_counter()
+        critic = self.model.critic
+        was_training = critic.training
+        critic.set_training_mode(False)
+        try:
+            values = th.stack(critic(self._obs, self._actions)).mean(dim=0)
+        finally:
+            critic.set_training_mode(was_training)
+        s = self.settings
+        if self._values is not None:
+            change = float((values - self._values).abs().mean() / values.abs().mean().clamp_min(1e-8))
+            if not math.isfinite(change):
+                raise NonFiniteLoss(change, "the critics' change on the probe batch", f"after {step} updates")
+            self.curve.append((step, change))
+            # the first update from which every check has stayed under the tolerance
+            under = change < s.tolerance
+            self._under_since = (self._last_step if self._under_since is None else self._under_since) if under else None
+        self._values = values
+        self._last_step = step
+        self.seconds += time.perf_counter() - start
+        if self._under_since is None or step < s.min_steps or step >= self.n_updates:
+            return False
+        self.stopped = step - self._under_since >= s.patience
+        return self.stopped
+
+    def finish(self, step: int) -> ValidationStats:
+        """End of the phase after ``step`` updates: the critics stay as they are."""
+        changes = [change for _, change in self.curve]
+        best = min(self.curve, key=lambda point: point[1]) if self.curve else None
+        return ValidationStats(
+            metric="converged",
+            first=changes[0] if changes else math.nan,
+            best=best[1] if best is not None else math.nan,
+            last=changes[-1] if changes else math.nan,
+            best_step=best[0] if best is not None else None,
+            checks=len(self.curve),
+            stopped_early=self.stopped,
+            restored=False,
+            seconds=self.seconds,
+        )
+
+
+#: what checks one adaptive phase
+PhaseCheck = PhaseValidation | ConvergenceCheck
+
+
+def phase_check(model: SPEQ, settings: EarlyStopping, n_updates: int) -> PhaseCheck:
+    """The check of one phase that ``settings`` asks for: a held-out validation metric or the convergence rule."""
+    if settings.metric == "converged":
+        return ConvergenceCheck(model, settings, n_updates)
+    return PhaseValidation(model, settings, n_updates)

@@ -12,7 +12,7 @@ import torch as th
 from stable_baselines3.common.logger import Logger
 
 from sb3_speq.common.diagnostics import q_bias
-from sb3_speq.speq.early_stopping import PhaseValidation, ValidationStats
+from sb3_speq.speq.early_stopping import PhaseCheck, ValidationStats, phase_check
 from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES, FastStabilization, fast_path_unsupported
 from sb3_speq.speq.losses import NonFiniteLoss, critic_step
 
@@ -177,7 +177,7 @@ class Phase:
         bias_before = q_bias(model)
         start = time.perf_counter()
         fast: FastStabilization | None = None
-        validation: PhaseValidation | None = None
+        validation: PhaseCheck | None = None
         pbar = None
         try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), the modes are reset below
             model.policy.set_training_mode(True)
@@ -190,7 +190,7 @@ class Phase:
                 pbar = tqdm(total=self.n_updates, desc=f"stabilization {self.number}", leave=False)
             fast = FastStabilization(model, compile=self.compile) if self.fast_path else None
             if self.early_stopping is not None:
-                validation = PhaseValidation(model, self.early_stopping, self.n_updates)
+                validation = phase_check(model, self.early_stopping, self.n_updates)
                 validation.check(0)
             done = self._updates(fast, validation, pbar)
             validation_stats = validation.finish(done) if validation is not None else None
@@ -219,7 +219,7 @@ class Phase:
             validation=validation_stats,
         )
 
-    def _updates(self, fast: FastStabilization | None, validation: PhaseValidation | None, pbar: Any) -> int:
+    def _updates(self, fast: FastStabilization | None, validation: PhaseCheck | None, pbar: Any) -> int:
         """The update loop, in blocks that end at each validation check; returns the updates made."""
         n = self.n_updates
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from stable_baselines3.common.type_aliases import TrainFreq, TrainFrequencyUnit
+
 #: the paper's settings shared by every environment (Appendix A): random steps, F and N
 LEARNING_STARTS = 5_000
 STABILIZATION_FREQ = 10_000
@@ -19,6 +21,19 @@ def phases_due(num_timesteps: int, freq: int, learning_starts: int, n_updates: i
         return 0
     first = max(-(-learning_starts // freq), 1)
     return max(num_timesteps // freq - first + 1, 0)
+
+
+def check_rollout(freq: int, train_freq: TrainFreq, n_envs: int) -> None:
+    """Phases run at rollout ends, so a rollout must not cross a multiple of F twice (or run late and in pairs)."""
+    if train_freq.unit != TrainFrequencyUnit.STEP:
+        raise ValueError(
+            f"train_freq must count steps when phases run (stabilization_freq={freq}): an episode can cross "
+            f"several multiples of F, got train_freq={tuple(train_freq)}"
+        )
+    if freq < train_freq.frequency * n_envs:
+        raise ValueError(
+            f"stabilization_freq must be >= train_freq steps x n_envs ({train_freq.frequency} x {n_envs}), got {freq}"
+        )
 
 
 @dataclass
@@ -54,6 +69,8 @@ class PhaseSchedule:
 
     def reschedule(self, freq: int, learning_starts: int, n_updates: int, num_timesteps: int) -> None:
         """New F, ``learning_starts`` or N (load overrides): what is owed stays owed, unless phases are now off."""
+        if (freq, learning_starts, n_updates) == (self.freq, self.learning_starts, self.n_updates):
+            return
         owed = self.owed(num_timesteps)
         self.freq = freq
         self.learning_starts = learning_starts

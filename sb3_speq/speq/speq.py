@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import inspect
 import warnings
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -16,17 +15,25 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_speq.speq import losses
 from sb3_speq.speq.callbacks import StabilizationCallback, find_callbacks
-from sb3_speq.speq.checks import check_number, check_settings
+from sb3_speq.speq.checks import check_number, check_settings, init_arguments
 from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_loss, critic_step, target_subset, td_target
+from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_step, target_subset, td_target
 from sb3_speq.speq.phase import Phase, PhaseStats
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
-from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, PhaseSchedule, phases_due
+from sb3_speq.speq.schedule import (
+    LEARNING_STARTS,
+    STABILIZATION_FREQ,
+    STABILIZATION_STEPS,
+    PhaseSchedule,
+    check_rollout,
+    phases_due,
+)
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
@@ -202,21 +209,12 @@ class SPEQ(SAC):
         if _init_setup_model:
             self._setup_model()
 
+    def _schedule_settings(self) -> tuple[int, int, int]:
+        return self.stabilization_freq, self.learning_starts, self.stabilization_steps
+
     def _check_schedule(self, env: VecEnv) -> None:
-        """One rollout must not cross F twice, or phases would run late and in pairs."""
-        if not (self.stabilization_freq and self.stabilization_steps):
-            return
-        freq: Any = self.train_freq  # a TrainFreq once the model is set up
-        if freq.unit != TrainFrequencyUnit.STEP:
-            raise ValueError(
-                f"train_freq must count steps when phases run (stabilization_freq={self.stabilization_freq}): an "
-                f"episode can cross several multiples of F, got train_freq={tuple(freq)}"
-            )
-        if self.stabilization_freq < freq.frequency * env.num_envs:
-            raise ValueError(
-                f"stabilization_freq must be >= train_freq steps x n_envs ({freq.frequency} x {env.num_envs}), "
-                f"got {self.stabilization_freq}"
-            )
+        if self.stabilization_freq and self.stabilization_steps:
+            check_rollout(self.stabilization_freq, self.train_freq, env.num_envs)  # type: ignore[arg-type]
 
     @property
     def critic_updates(self) -> int:
@@ -294,7 +292,7 @@ class SPEQ(SAC):
             target_q = td_target(
                 replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), self.current_ent_coef(), subset
             )
-        return critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
+        return losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
 
     def _actor_update(self, replay_data: ReplayBufferSamples, logs: dict[str, list[float]] | None = None) -> None:
         """One SAC actor update and, when alpha is learned, one entropy-coefficient update; losses go to ``logs``."""
@@ -397,6 +395,8 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
+        # F, learning_starts or N set as attributes since the last learn() count from now
+        self.phase_schedule.reschedule(*self._schedule_settings(), self.num_timesteps)
         if reset_num_timesteps:
             # a new run counts from step 0 (as SB3 is about to); a phase owed when the last run stopped (a
             # checkpoint at a boundary, continued with RL Zoo's -i) runs first
@@ -426,7 +426,7 @@ class SPEQ(SAC):
         # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
         check_settings(vars(self))
-        settings = (self.stabilization_freq, self.learning_starts, self.stabilization_steps)
+        settings = self._schedule_settings()
         if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
             self.phase_schedule = PhaseSchedule(*settings, ran=phases_due(self.num_timesteps, *settings))
         else:  # a loaded model: its overrides keep the phases it owes
@@ -454,7 +454,7 @@ class SPEQ(SAC):
         **kwargs: Any,
     ) -> SelfSPEQ:
         """SB3's ``load``; overrides must be constructor arguments and are checked as the constructor checks them."""
-        unknown = sorted(set(kwargs) - _init_arguments(cls))
+        unknown = sorted(set(kwargs) - init_arguments(cls))
         if unknown:
             raise ValueError(f"{cls.__name__}.load: {unknown} are not {cls.__name__} arguments (see help({cls.__name__}))")
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
@@ -463,22 +463,6 @@ class SPEQ(SAC):
         # rebuilt from the policy and the callbacks of each learn(), never saved
         excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar"]
         return [*super()._excluded_save_params(), *excluded]
-
-
-def _init_arguments(cls: type) -> set[str]:
-    """
-    The named arguments of ``cls``'s constructor: over its MRO, up to the first ``__init__`` that takes no
-    ``**kwargs`` (a subclass that adds one argument and passes the rest on takes SPEQ's too).
-    """
-    names: set[str] = set()
-    for klass in cls.__mro__:
-        if "__init__" not in vars(klass):
-            continue
-        parameters = inspect.signature(vars(klass)["__init__"]).parameters.values()
-        names |= {p.name for p in parameters if p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)}
-        if all(p.kind is not p.VAR_KEYWORD for p in parameters):
-            break
-    return names - {"self"}
 
 
 __all__ = ["SPEQ", "NonFiniteLossError"]

@@ -1,0 +1,255 @@
+"""
+The offline study behind the convergence rule (docs/adaptive.md, "Phases that stop when the critics
+have converged"), on checkpoints of SPEQ runs taken just before a phase:
+
+    # SPEQ with the paper's settings (the speq preset), saved with its buffer at each --at, before
+    # that step's phase (resumes from the last checkpoint it wrote)
+    python benchmarks/convergence_study.py checkpoints --env Hopper-v5 --at 20000 50000 90000 \\
+        --out benchmarks/results/convergence_study
+
+    # for one checkpoint: the candidate signals every --check-freq updates into a 75k phase, and
+    # where the rule would stop for each --tolerances
+    python benchmarks/convergence_study.py signals --env Hopper-v5 --at 20000 --out ...
+
+    # for one checkpoint: phases of each N, each followed by 5,000 online env steps and an
+    # evaluation of 10 episodes
+    python benchmarks/convergence_study.py returns --env Hopper-v5 --at 20000 --n 10000 25000 50000 75000 --out ...
+
+    python benchmarks/convergence_study.py report --out ...   # tables and figures
+
+Each command writes a JSON file per checkpoint into ``--out`` and skips what is there. The signals:
+the relative change of the critics' values on a fixed probe batch of the buffer between two checks
+(the rule's, ``sb3_speq.speq.early_stopping.ConvergenceCheck``), the Q-bias against the Monte-Carlo
+return (``sb3_speq.common.diagnostics.q_bias``) and the windowed training loss (the mean loss of each
+block of ``--check-freq`` updates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def checkpoint_name(env_id: str, at: int, seed: int) -> str:
+    return f"{env_id}__{seed}__{at}"
+
+
+def make_checkpoints(args: argparse.Namespace) -> None:
+    """Train SPEQ (the ``speq`` preset) and save it with its buffer at each ``--at``, before that step's phase."""
+    import gymnasium as gym
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from sb3_speq import SPEQ
+    from sb3_speq.presets import make_model
+
+    folder = Path(args.out) / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    wanted = sorted(args.at)
+
+    class SaveAt(BaseCallback):
+        """Saves in ``on_step``, before the step's transition and phase (as SB3's ``CheckpointCallback``)."""
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps in wanted:
+                path = folder / checkpoint_name(args.env, self.num_timesteps, args.seed)
+                self.model.save_replay_buffer(f"{path}_buffer")  # first: a checkpoint is done once its model file exists
+                self.model.save(path)
+                print(f"saved {path} after {time.perf_counter() - started:.0f} s", flush=True)
+            return True
+
+    done = [at for at in wanted if (folder / f"{checkpoint_name(args.env, at, args.seed)}.zip").exists()]
+    started = time.perf_counter()
+    if done:
+        path = folder / checkpoint_name(args.env, done[-1], args.seed)
+        model = SPEQ.load(path, env=gym.make(args.env))
+        model.load_replay_buffer(f"{path}_buffer")
+        print(f"resumed from {path}", flush=True)
+    else:
+        model = make_model("speq", args.env, scale=args.scale, seed=args.seed)
+    if len(done) < len(wanted):
+        model.learn(wanted[-1] - model.num_timesteps, callback=SaveAt(), reset_num_timesteps=False)
+
+
+def load(args: argparse.Namespace, at: int, **overrides: Any) -> Any:
+    """The checkpoint at ``at`` with its buffer; its owed phase is the study's to run."""
+    import gymnasium as gym
+
+    from sb3_speq import SPEQ
+
+    path = Path(args.out) / "checkpoints" / checkpoint_name(args.env, at, args.seed)
+    model = SPEQ.load(path, env=gym.make(args.env), **overrides)
+    model.load_replay_buffer(f"{path}_buffer")
+    return model
+
+
+def probe_values(model: Any, probe: tuple[Any, Any]) -> Any:
+    """The critics' mean value (dropout off) on the probe batch, as the convergence rule measures it."""
+    import torch as th
+
+    critic = model.critic
+    critic.set_training_mode(False)
+    with th.no_grad():
+        return th.stack(critic(*probe)).mean(dim=0)
+
+
+def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
+    """The candidate signals every ``--check-freq`` updates into a phase of ``--phase`` updates."""
+    import torch as th
+    from stable_baselines3.common.utils import obs_as_tensor
+
+    from sb3_speq.common.buffers import transitions
+    from sb3_speq.common.diagnostics import q_bias
+    from sb3_speq.speq.early_stopping import PROBE_SIZE
+
+    model = load(args, at)
+    rng = np.random.default_rng(args.seed)
+    buffer = model.replay_buffer
+    pos = rng.integers(0, buffer.pos if not buffer.full else buffer.buffer_size, size=PROBE_SIZE)
+    data = transitions(buffer, pos, np.zeros_like(pos))
+    probe = (obs_as_tensor(data["obs"], model.device), th.as_tensor(data["actions"], device=model.device).float())
+    rows: list[dict[str, float]] = []
+    previous = probe_values(model, probe)
+    bias = q_bias(model)
+    rows.append({"updates": 0, "change": float("nan"), "q_bias": bias["bias"], "loss": float("nan")})
+    started = time.perf_counter()
+    for done in range(args.check_freq, args.phase + 1, args.check_freq):
+        stats = model.stabilize(args.check_freq)  # one phase in pieces: the same updates, the same Adam state
+        values = probe_values(model, probe)
+        change = float((values - previous).abs().mean() / values.abs().mean().clamp_min(1e-8))
+        previous = values
+        row = {"updates": done, "change": change, "q_bias": stats.q_bias_after, "loss": stats.critic_loss_end}
+        rows.append(row)
+        print(f"{args.env} {at}: {done} updates, change {change:.4g}, Q-bias {stats.q_bias_after:.4g}", flush=True)
+    seconds = time.perf_counter() - started
+    return {"env": args.env, "at": at, "seed": args.seed, "check_freq": args.check_freq, "rows": rows, "seconds": seconds}
+
+
+def stop_point(rows: list[dict[str, float]], tolerance: float, patience: int, check_freq: int, min_steps: int) -> int | None:
+    """Where the convergence rule stops on a recorded curve (``None``: it runs all N), as ConvergenceCheck decides."""
+    under_since = None
+    last = 0
+    for row in rows[1:]:
+        step = int(row["updates"])
+        under_since = (last if under_since is None else under_since) if row["change"] < tolerance else None
+        last = step
+        if under_since is not None and step >= min_steps and step - under_since >= patience and step < rows[-1]["updates"]:
+            return step
+    return None
+
+
+def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
+    """For each N: the phase, then 5,000 online env steps without phases, then 10 evaluation episodes."""
+    import gymnasium as gym
+    import torch as th
+    from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.monitor import Monitor
+
+    results = []
+    for n_updates in args.n:
+        model = load(args, at, stabilization_freq=0)  # F = 0: the owed phase is the study's, none in the next 5k
+        np.random.seed(args.seed)
+        th.manual_seed(args.seed)
+        started = time.perf_counter()
+        stats = model.stabilize(n_updates)
+        model.learn(args.online_steps, reset_num_timesteps=False)
+        eval_env = Monitor(gym.make(args.env))
+        eval_env.reset(seed=args.seed)
+        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
+        row = {"n": n_updates, "return": float(mean), "std": float(std), "q_bias_after": stats.q_bias_after}
+        row["seconds"] = time.perf_counter() - started
+        results.append(row)
+        print(f"{args.env} {at}: N = {n_updates}: return {mean:.1f} +- {std:.1f}", flush=True)
+    return {"env": args.env, "at": at, "seed": args.seed, "online_steps": args.online_steps, "rows": results}
+
+
+def report(args: argparse.Namespace) -> None:
+    """Print the tables and draw the figures of the study from its JSON files."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(args.out)
+    signal_files = sorted(out.glob("signals__*.json"))
+    return_files = sorted(out.glob("returns__*.json"))
+    for path in signal_files:
+        data = json.loads(path.read_text())
+        rows = data["rows"]
+        print(f"\n{data['env']} at {data['at']} env steps: the rule's stop (updates; - = all {rows[-1]['updates']})")
+        print("| tolerance | patience 2k | patience 5k | patience 10k |\n|---|---|---|---|")
+        for tolerance in args.tolerances:
+            stops = [stop_point(rows, tolerance, p, data["check_freq"], args.min_steps) for p in (2_000, 5_000, 10_000)]
+            print(f"| {tolerance:g} | " + " | ".join("-" if s is None else f"{s:,}" for s in stops) + " |")
+    if signal_files:
+        fig, axes = plt.subplots(3, len(signal_files), figsize=(4 * len(signal_files), 8), squeeze=False)
+        for col, path in enumerate(signal_files):
+            data = json.loads(path.read_text())
+            updates = [r["updates"] for r in data["rows"]]
+            for row, key in enumerate(("change", "q_bias", "loss")):
+                axes[row][col].plot(updates, [r[key] for r in data["rows"]])
+                axes[row][col].set_ylabel(key)
+                if key == "change":
+                    axes[row][col].set_yscale("log")
+            axes[0][col].set_title(f"{data['env']} at {data['at']:,}")
+            axes[2][col].set_xlabel("updates into the phase")
+        fig.tight_layout()
+        fig.savefig(out / "signals.png", dpi=100)
+    if return_files:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        print("\n| env | checkpoint | " + " | ".join(f"N = {n:,}" for n in args.n) + " |")
+        print("|---|---|" + "---|" * len(args.n))
+        for path in return_files:
+            data = json.loads(path.read_text())
+            by_n = {r["n"]: r for r in data["rows"]}
+            ax.plot(list(by_n), [r["return"] for r in by_n.values()], marker="o", label=f"{data['env']} {data['at']:,}")
+            cells = [f"{by_n[n]['return']:.0f} +- {by_n[n]['std']:.0f}" if n in by_n else "" for n in args.n]
+            print(f"| {data['env']} | {data['at']:,} | " + " | ".join(cells) + " |")
+        ax.set_xlabel("N (updates of the phase)")
+        ax.set_ylabel(f"return after {json.loads(return_files[0].read_text())['online_steps']:,} more env steps")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(out / "returns.png", dpi=100)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("command", choices=["checkpoints", "signals", "returns", "report"])
+    parser.add_argument("--env", default="Hopper-v5")
+    parser.add_argument("--at", type=int, nargs="+", default=[20_000, 50_000, 90_000], help="checkpoints' env steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="benchmarks/results/convergence_study")
+    parser.add_argument("--phase", type=int, default=75_000, help="signals: the phase's updates")
+    parser.add_argument("--check-freq", type=int, default=1_000, help="signals: updates between two checks")
+    parser.add_argument("--n", type=int, nargs="+", default=[10_000, 25_000, 50_000, 75_000], help="returns: the N")
+    parser.add_argument("--online-steps", type=int, default=5_000, help="returns: env steps after the phase")
+    parser.add_argument("--episodes", type=int, default=10, help="returns: evaluation episodes")
+    parser.add_argument("--tolerances", type=float, nargs="+", default=[0.003, 0.005, 0.01, 0.02], help="report")
+    parser.add_argument("--min-steps", type=int, default=0, help="report: the rule's warm-up")
+    parser.add_argument("--scale", type=float, default=1.0, help="checkpoints: shrinks random steps, F and N (tests)")
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args()
+    import torch as th
+
+    th.set_num_threads(args.threads)
+    if args.command == "checkpoints":
+        make_checkpoints(args)
+    elif args.command == "report":
+        report(args)
+    else:
+        for at in args.at:
+            path = Path(args.out) / f"{args.command}__{args.env}__{args.seed}__{at}.json"
+            if path.exists():
+                print(f"{path} is there: skipped")
+                continue
+            result = signals(args, at) if args.command == "signals" else returns(args, at)
+            path.write_text(json.dumps(result, indent=1))
+            print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
