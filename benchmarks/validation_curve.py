@@ -62,7 +62,7 @@ def main() -> None:
     early_stopping.PhaseValidation.check = recording_check  # type: ignore[method-assign]
     print(f"buffer {model.replay_buffer.size():,} transitions, timestep {model.num_timesteps:,}")  # type: ignore[union-attr]
     print("update | td | policy | q_bias | normalized_q_bias")
-    stats = model.stabilize(args.updates)
+    stats = model.stabilize(args.updates).as_dict()
     print({k: round(v, 4) for k, v in stats.items()})
     if args.json:
         Path(args.json).write_text(json.dumps({"args": vars(args), "curve": rows, "stats": stats}, indent=2))

@@ -90,6 +90,10 @@ class PhaseStats:
     def __contains__(self, key: object) -> bool:
         return key in self.as_dict()
 
+    def get(self, key: str, default: float | None = None) -> float | None:
+        """A figure by its logged name, or ``default`` (as ``dict.get``)."""
+        return self.as_dict().get(key, default)
+
     def record(self, logger: Logger) -> None:
         """Log every figure under ``speq/phase_*``."""
         for key, value in self.as_dict().items():
