@@ -39,6 +39,15 @@ assert convert_speq_params(study.best_trial.params) == {"stabilization_freq": 50
 }
 
 
+#: examples run elsewhere, as part of a test that asserts more than that they run
+RUN_ELSEWHERE = {("speq.md", 0): "tests/test_learning.py runs it as the learning test"}
+
+
+def example(page: str, index: int) -> str:
+    """The ``index``-th ``python`` example of ``docs/<page>``."""
+    return next(code for p, i, code in EXAMPLES if (p, i) == (page, index))
+
+
 def _examples() -> list[tuple[str, int, str]]:
     found = []
     for page in sorted((ROOT / "docs").glob("*.md")):
@@ -58,6 +67,8 @@ def test_the_docs_have_examples() -> None:
 @pytest.mark.parametrize(("page", "index", "code"), EXAMPLES, ids=[f"{p}-{i}" for p, i, _ in EXAMPLES])
 def test_docs_example_runs(page: str, index: int, code: str, tmp_path: Path) -> None:
     key = (page, index)
+    if key in RUN_ELSEWHERE:
+        pytest.skip(RUN_ELSEWHERE[key])
     script = SETUP.get(key, "") + code + CHECK.get(key, "")
     result = subprocess.run(
         [sys.executable, "-c", script], cwd=tmp_path, capture_output=True, text=True, timeout=600, check=False

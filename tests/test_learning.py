@@ -9,6 +9,8 @@ docs/speq.md). -400 sits well above every SAC run and well below every SPEQ run.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import gymnasium as gym
 import pytest
 from stable_baselines3 import SAC
@@ -25,9 +27,16 @@ def mean_return(model: SAC) -> float:
     return float(mean)
 
 
-def test_speq_learns_pendulum_in_3000_steps() -> None:
-    model = SPEQ("MlpPolicy", "Pendulum-v1", stabilization_freq=500, stabilization_steps=1_500, **SETTINGS)
-    model.learn(3_000)
+def test_speq_learns_pendulum_in_3000_steps(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """docs/speq.md's example, run as written: these settings, a progress bar, a verbose line per phase."""
+    from tests.test_docs_examples import example
+
+    monkeypatch.chdir(tmp_path)  # the example saves its model
+    namespace: dict = {}
+    exec(example("speq.md", 0), namespace)
+    model = namespace["model"]
+    assert (model.learning_starts, model.seed, model.policy_kwargs["net_arch"]) == (500, 0, [64, 64])
+    assert (model.stabilization_freq, model.stabilization_steps, model.num_timesteps) == (500, 1_500, 3_000)
     assert model.n_stabilization_phases == 6
     assert mean_return(model) > THRESHOLD
 
