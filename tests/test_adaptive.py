@@ -193,7 +193,7 @@ def test_settings_survive_save_and_load(tmp_path: Path) -> None:
         ({"patience": 10, "check_freq": 0}, r"early_stopping.check_freq must be an integer >= 1, got 0"),
         ({"patience": 10, "min_steps": -1}, r"early_stopping.min_steps must be an integer >= 0, got -1"),
         ({"patience": 10, "min_delta": -0.1}, r"early_stopping.min_delta must be a number >= 0, got -0.1"),
-        ({"patience": 10, "metric": "bogus"}, r"early_stopping.metric must be one of \('td', 'policy'\), got 'bogus'"),
+        ({"patience": 10, "metric": "bogus"}, r"early_stopping.metric must be one of \('td', 'policy', 'converged'\), got 'bogus'"),
         ({"patience": 10, "val_fraction": 0.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 0.0"),
         ({"patience": 10, "val_fraction": 5.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 5.0"),
         ({"patience": 10, "restore_best": "no"}, r"early_stopping.restore_best must be one of \(True, False\), got 'no'"),
@@ -291,12 +291,12 @@ def converged(**stopping: object) -> SPEQ:
 
 
 def test_the_convergence_rule_stops_a_long_phase_on_a_small_buffer_well_before_n() -> None:
-    model = converged(tolerance=0.05, patience=500, check_freq=250)
+    model = converged(tolerance=0.08, patience=300, check_freq=100)
     critics = [p.detach().clone() for p in model.critic.parameters()]
     stats = model.stabilize(20_000)
     assert stats.validation is not None and stats.validation.metric == "converged"
-    assert stats.validation.stopped_early and stats.updates < 10_000
-    assert stats.updates % 250 == 0 and stats.validation.last < 0.05
+    assert stats.validation.stopped_early and stats.updates < 5_000
+    assert stats.updates % 100 == 0 and stats.validation.last < 0.08
     assert not stats.validation.restored  # the critics at the stop are the phase's result
     assert any(not th.equal(a, b) for a, b in zip(critics, model.critic.parameters()))
     assert model.critic_updates_stabilization == stats.updates

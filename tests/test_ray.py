@@ -97,6 +97,7 @@ def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_pat
     assert again.stdout.count("(done)") == 4 and "Ray cluster" not in again.stdout
 
 
+@pytest.mark.slow  # about a minute; the default run keeps the four-run test of the same cluster
 def test_a_run_whose_node_dies_is_retried_on_the_other_node(cluster: Any, tmp_path: Path) -> None:
     # runs long enough to be killed in their middle: 600 env steps, an evaluation every 20
     settings = ["--seeds", "0", "1", "--systems", "sac", "--steps", "600", "--scale", "0.02", "--eval-episodes", "1"]

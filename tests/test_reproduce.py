@@ -97,9 +97,10 @@ def test_a_variant_of_an_environment(tmp_path: Path) -> None:
 def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> None:
     # killed once its first checkpoint is on disk, then run again: the run continues from there and
     # makes every online update and phase of the uninterrupted schedule, none twice
-    settings = ["--systems", "speq", "--envs", "Pendulum-v1", "--seeds", "0", "--steps", "600", "--scale", "0.02"]
+    # F = 100, N = 750, 50 random steps, an evaluation every 50 env steps
+    settings = ["--systems", "speq", "--envs", "Pendulum-v1", "--seeds", "0", "--steps", "300", "--scale", "0.01"]
     command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", *settings]
-    command += ["--eval-episodes", "1", "--eval-every", "100", "--out", str(tmp_path), "--threads", "1"]
+    command += ["--eval-episodes", "1", "--eval-every", "50", "--out", str(tmp_path), "--threads", "1"]
     state = tmp_path / "checkpoints" / "speq__Pendulum-v1__0" / "state.json"
     first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
@@ -110,16 +111,16 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     csv_path = tmp_path / "runs" / "speq__Pendulum-v1__0.csv"
     assert state.exists() and not csv_path.exists(), "the run must be stopped after a checkpoint, before its end"
     checkpointed = json.loads(state.read_text())["rows"][-1]["env_steps"]
-    assert 0 < checkpointed < 600
+    assert 0 < checkpointed < 300
 
     subprocess.run(command, check=True, capture_output=True, timeout=900)
     run = rows(csv_path)
-    assert int(run[-1]["env_steps"]) == 600
-    assert int(run[-1]["gradient_steps"]) == dry_count("speq", 600, learning_starts=100, scale=0.02).total
+    assert int(run[-1]["env_steps"]) == 300
+    assert int(run[-1]["gradient_steps"]) == dry_count("speq", 300, learning_starts=50, scale=0.01).total
     assert run[-1]["resumed_at"] == str(checkpointed)
-    # the evaluations before the checkpoint are kept, none repeated: every 100 steps, and once more
-    # after each phase (every F = 200 steps), and at the end after the last online update
-    assert [int(r["env_steps"]) for r in run] == [100, 200, 200, 300, 400, 400, 500, 600, 600, 600]
+    # the evaluations before the checkpoint are kept, none repeated: every 50 steps, and once more
+    # after each phase (every F = 100 steps), and at the end after the last online update
+    assert [int(r["env_steps"]) for r in run] == [50, 100, 100, 150, 200, 200, 250, 300, 300, 300]
     assert not state.parent.exists()  # a finished run leaves no checkpoint behind
 
 

@@ -162,7 +162,7 @@ class Phase:
         self.n_updates = n_updates
         self.number = number
         self.progress_bar = progress_bar
-        self.updates = model.stabilization_updates
+        self.stabilization_updates = model.stabilization_updates
         self.early_stopping = model.early_stopping
         self.device = model.device
         #: why the fast path cannot run this phase (``None``: it runs, or the reference path was asked for)
@@ -186,7 +186,7 @@ class Phase:
         try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), the modes are reset below
             model.policy.set_training_mode(True)
             model.critic_target.set_training_mode(model.policy.target_dropout)
-            if self.updates == "critic":
+            if self.stabilization_updates == "critic":
                 model.actor.set_training_mode(False)
             if self.progress_bar:
                 from tqdm.rich import tqdm
@@ -240,7 +240,7 @@ class Phase:
                     if fast is not None:
                         self.losses[i] = fast.update(fast.sample_indices(positions), check_finite)
                     else:
-                        self.losses[i] = reference_update(self.model, check_finite, self.updates, positions)
+                        self.losses[i] = reference_update(self.model, check_finite, self.stabilization_updates, positions)
                 except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
                     raise NonFiniteLoss(error.value, where=f"at update {i + 1} of {n}") from None
                 self.applied += 1
