@@ -193,7 +193,10 @@ def test_settings_survive_save_and_load(tmp_path: Path) -> None:
         ({"patience": 10, "check_freq": 0}, r"early_stopping.check_freq must be an integer >= 1, got 0"),
         ({"patience": 10, "min_steps": -1}, r"early_stopping.min_steps must be an integer >= 0, got -1"),
         ({"patience": 10, "min_delta": -0.1}, r"early_stopping.min_delta must be a number >= 0, got -0.1"),
-        ({"patience": 10, "metric": "bogus"}, r"early_stopping.metric must be one of \('td', 'policy', 'converged'\), got 'bogus'"),
+        (
+            {"patience": 10, "metric": "bogus"},
+            r"early_stopping.metric must be one of \('td', 'policy', 'converged'\), got 'bogus'",
+        ),
         ({"patience": 10, "val_fraction": 0.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 0.0"),
         ({"patience": 10, "val_fraction": 5.0}, r"early_stopping.val_fraction must be a number in \(0, 0.5\], got 5.0"),
         ({"patience": 10, "restore_best": "no"}, r"early_stopping.restore_best must be one of \(True, False\), got 'no'"),

@@ -10,8 +10,6 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
-from sb3_speq.speq.policies import SPEQPolicy
-
 #: SPEQ's integer arguments and their minimum
 INTEGERS = {
     "stabilization_freq": 0,
@@ -64,10 +62,13 @@ def check_choice(name: str, value: Any, choices: Sequence[Any]) -> None:
         raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
 
 
-def check_settings(values: dict[str, Any]) -> None:
-    """Check a SPEQ model's settings (its attributes, ``early_stopping`` parsed): ``ValueError`` names the first bad one."""
+def check_settings(values: dict[str, Any], policy_base: type) -> None:
+    """
+    Check a SPEQ model's settings (its attributes, ``early_stopping`` parsed): ``ValueError`` names the first bad
+    one; ``policy_base``: the class its policy must derive from (SPEQ's, with the dropout critics).
+    """
     policy = values["policy_class"]
-    if not issubclass(policy, SPEQPolicy):
+    if not issubclass(policy, policy_base):
         raise ValueError(
             f"policy must be one of ['CnnPolicy', 'MlpPolicy', 'MultiInputPolicy'] or a SPEQPolicy subclass, got "
             f"{policy.__name__}: SPEQ needs its dropout critics. A SAC checkpoint cannot be loaded as SPEQ; load it "

@@ -18,6 +18,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from sb3_speq.common.dropout import MaskSampler
+from sb3_speq.speq.checks import check_choice, check_number
 
 DROPOUT_METHODS = ("auto", "sparse", "torch")
 #: ``nn.LayerNorm``'s default epsilon
@@ -153,12 +154,9 @@ class SPEQPolicy(SACPolicy):
         dropout_method: str = "auto",
         **kwargs: Any,
     ):
-        if not 0.0 <= dropout_rate < 1.0:
-            raise ValueError(f"policy_kwargs['dropout_rate'] must be in [0, 1), got {dropout_rate!r}")
-        if dropout_method not in DROPOUT_METHODS:
-            raise ValueError(f"policy_kwargs['dropout_method'] must be one of {DROPOUT_METHODS}, got {dropout_method!r}")
-        if kwargs.get("n_critics", 2) < 1:
-            raise ValueError(f"policy_kwargs['n_critics'] must be >= 1, got {kwargs['n_critics']!r}")
+        check_number("policy_kwargs['dropout_rate']", dropout_rate, 0.0, 1.0, open_high=True)
+        check_choice("policy_kwargs['dropout_method']", dropout_method, DROPOUT_METHODS)
+        check_number("policy_kwargs['n_critics']", kwargs.get("n_critics", 2), 1, integer=True)
         self.dropout_rate, self.layer_norm = dropout_rate, layer_norm
         self.target_dropout, self.dropout_method = target_dropout, dropout_method
         kwargs.setdefault("features_extractor_class", self.default_features_extractor)

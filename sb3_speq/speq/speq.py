@@ -425,7 +425,7 @@ class SPEQ(SAC):
     def _setup_model(self) -> None:
         # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
-        check_settings(vars(self))
+        check_settings(vars(self), SPEQPolicy)
         settings = self._schedule_settings()
         if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
             self.phase_schedule = PhaseSchedule(*settings, ran=phases_due(self.num_timesteps, *settings))
