@@ -19,6 +19,28 @@ if TYPE_CHECKING:
 TAIL_WEIGHT = 0.05
 
 
+def _last_episodes(buffer: Any, n_episodes: int, gamma: float) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The buffer positions, env indices and discounted returns of each env's last complete episodes."""
+    margin = math.ceil(math.log(TAIL_WEIGHT) / math.log(gamma)) if 0.0 < gamma < 1.0 else 0
+    order = np.roll(np.arange(buffer.buffer_size), -buffer.pos) if buffer.full else np.arange(buffer.pos)  # oldest first
+    episodes = []
+    for env in range(buffer.n_envs):
+        ends = np.flatnonzero(buffer.dones[order, env] > 0)
+        # the first episode of a wrapped buffer may have lost its start: it begins after an end
+        starts = np.concatenate([[0], ends[:-1] + 1])
+        if buffer.full:
+            starts, ends = starts[1:], ends[1:]
+        for start, end in list(zip(starts, ends))[-n_episodes:]:
+            idx = order[start : end + 1]
+            rewards = buffer.rewards[idx, env].astype(np.float64)
+            # G_t = r_t + gamma G_(t+1), from the episode's end
+            discounted = np.array(list(itertools.accumulate(rewards[::-1], lambda g, r: r + gamma * g)))[::-1]
+            keep = len(idx) - (margin if buffer.timeouts[idx[-1], env] > 0 else 0)
+            if keep > 0:
+                episodes.append((idx[:keep], np.full(keep, env), discounted[:keep]))
+    return episodes
+
+
 def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
     """
     The critics' estimate (dropout off) on the last ``n_episodes`` complete episodes of the replay
@@ -36,24 +58,7 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
     buffer = model.replay_buffer
     if buffer is None or buffer.size() == 0 or model._vec_normalize_env is not None:
         return {**nan, "n_states": 0.0}
-    gamma = float(model.gamma)
-    margin = math.ceil(math.log(TAIL_WEIGHT) / math.log(gamma)) if 0.0 < gamma < 1.0 else 0
-    order = np.roll(np.arange(buffer.buffer_size), -buffer.pos) if buffer.full else np.arange(buffer.pos)  # oldest first
-    episodes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # buffer positions, env indices, returns
-    for env in range(buffer.n_envs):
-        ends = np.flatnonzero(buffer.dones[order, env] > 0)
-        # the first episode of a wrapped buffer may have lost its start: it begins after an end
-        starts = np.concatenate([[0], ends[:-1] + 1])
-        if buffer.full:
-            starts, ends = starts[1:], ends[1:]
-        for start, end in list(zip(starts, ends))[-n_episodes:]:
-            idx = order[start : end + 1]
-            rewards = buffer.rewards[idx, env].astype(np.float64)
-            # G_t = r_t + gamma G_(t+1), from the episode's end
-            discounted = np.array(list(itertools.accumulate(rewards[::-1], lambda g, r: r + gamma * g)))[::-1]
-            keep = len(idx) - (margin if buffer.timeouts[idx[-1], env] > 0 else 0)
-            if keep > 0:
-                episodes.append((idx[:keep], np.full(keep, env), discounted[:keep]))
+    episodes = _last_episodes(buffer, n_episodes, float(model.gamma))
     if not episodes:
         return {**nan, "n_states": 0.0}
     row_idx, env_idx, mc = (np.concatenate(column) for column in zip(*episodes))

@@ -44,7 +44,10 @@ class PositionPool:
     """
 
     def __init__(self, numel: int, p: float, device: th.device | str = "cpu", masks_per_draw: int = 64):
-        self.numel, self.p, self.device, self.masks_per_draw = numel, p, device, masks_per_draw
+        self.numel = numel
+        self.p = p
+        self.device = device
+        self.masks_per_draw = masks_per_draw
         self._bounds = th.arange(1, masks_per_draw + 1, device=device) * numel
         self._ready: list[tuple[th.Tensor, int]] = []
 
@@ -72,7 +75,9 @@ class MaskSampler:
     """
 
     def __init__(self, p: float, method: str = "auto", reuse: bool = False):
-        self.p, self.method, self.reuse = p, method, reuse
+        self.p = p
+        self.method = method
+        self.reuse = reuse
         self.scale = 1.0 / (1.0 - p)
         self._pools: dict[tuple[int, th.device], PositionPool] = {}
         self._buffers: dict[tuple[tuple[int, ...], th.device, th.dtype], tuple[th.Tensor, th.Tensor | None]] = {}

@@ -81,8 +81,11 @@ class DropoutEnsembleCritic(BaseModel):
         super().__init__(
             observation_space, action_space, features_extractor=features_extractor, normalize_images=normalize_images
         )
-        self.share_features_extractor, self.n_critics = share_features_extractor, n_critics
-        self.dropout_rate, self.layer_norm, self.dropout_method = dropout_rate, layer_norm, dropout_method
+        self.share_features_extractor = share_features_extractor
+        self.n_critics = n_critics
+        self.dropout_rate = dropout_rate
+        self.layer_norm = layer_norm
+        self.dropout_method = dropout_method
         self.activation = activation_fn()
         self._sampler = MaskSampler(dropout_rate, dropout_method)  # randomness, not state: never saved
         sizes = [features_dim + get_action_dim(action_space), *net_arch, 1]
@@ -157,8 +160,10 @@ class SPEQPolicy(SACPolicy):
         check_number("policy_kwargs['dropout_rate']", dropout_rate, 0.0, 1.0, open_high=True)
         check_choice("policy_kwargs['dropout_method']", dropout_method, DROPOUT_METHODS)
         check_number("policy_kwargs['n_critics']", kwargs.get("n_critics", 2), 1, integer=True)
-        self.dropout_rate, self.layer_norm = dropout_rate, layer_norm
-        self.target_dropout, self.dropout_method = target_dropout, dropout_method
+        self.dropout_rate = dropout_rate
+        self.layer_norm = layer_norm
+        self.target_dropout = target_dropout
+        self.dropout_method = dropout_method
         kwargs.setdefault("features_extractor_class", self.default_features_extractor)
         kwargs["optimizer_kwargs"] = optimizer_kwargs = dict(kwargs.get("optimizer_kwargs") or {})
         optimizer_class = kwargs.get("optimizer_class", th.optim.Adam)

@@ -170,9 +170,8 @@ class SPEQ(SAC):
         self.actor_q_reduction = actor_q_reduction
         self.n_target_critics = n_target_critics
         self.exploration = exploration
-        self.early_stopping = early_stopping  # type: ignore[assignment]  # parsed in _setup_model
-        # the accounting (Table 1 counts each network update once); the settings are checked in _setup_model
-        self.n_stabilization_phases = 0
+        self.early_stopping = early_stopping  # type: ignore[assignment]  # parsed and checked in _setup_model
+        self.n_stabilization_phases = 0  # the accounting: Table 1 counts each network update once
         self.critic_updates_online = 0
         self.critic_updates_stabilization = 0
         self.actor_updates = 0
