@@ -56,22 +56,27 @@ def make_checkpoints(args: argparse.Namespace) -> None:
 
         def _on_step(self) -> bool:
             if self.num_timesteps in wanted:
-                path = folder / checkpoint_name(args.env, self.num_timesteps, args.seed)
-                self.model.save_replay_buffer(f"{path}_buffer")  # first: a checkpoint is done once its model file exists
-                self.model.save(path)
-                print(f"saved {path} after {time.perf_counter() - started:.0f} s", flush=True)
+                save(self.model, folder / checkpoint_name(args.env, self.num_timesteps, args.seed))
+            elif self.num_timesteps % args.every == 0:  # where an interrupted run resumes
+                save(self.model, folder / f"{args.env}__{args.seed}__latest")
             return True
 
-    done = [at for at in wanted if (folder / f"{checkpoint_name(args.env, at, args.seed)}.zip").exists()]
+    def save(model: SPEQ, path: Path) -> None:
+        model.save_replay_buffer(f"{path}_buffer")  # first: a checkpoint counts once its model file exists
+        model.save(path)
+        print(f"saved {path} at {model.num_timesteps} after {time.perf_counter() - started:.0f} s", flush=True)
+
     started = time.perf_counter()
-    if done:
-        path = folder / checkpoint_name(args.env, done[-1], args.seed)
+    saved = [folder / checkpoint_name(args.env, at, args.seed) for at in wanted]
+    saved = [path for path in [*saved, folder / f"{args.env}__{args.seed}__latest"] if Path(f"{path}.zip").exists()]
+    if saved:
+        path = max(saved, key=lambda path: SPEQ.load(path).num_timesteps)
         model = SPEQ.load(path, env=gym.make(args.env))
         model.load_replay_buffer(f"{path}_buffer")
-        print(f"resumed from {path}", flush=True)
+        print(f"resumed from {path} at {model.num_timesteps}", flush=True)
     else:
         model = make_model("speq", args.env, scale=args.scale, seed=args.seed)
-    if len(done) < len(wanted):
+    if model.num_timesteps < wanted[-1]:
         model.learn(wanted[-1] - model.num_timesteps, callback=SaveAt(), reset_num_timesteps=False)
 
 
@@ -231,6 +236,7 @@ def main() -> None:
     parser.add_argument("--tolerances", type=float, nargs="+", default=[0.003, 0.005, 0.01, 0.02], help="report")
     parser.add_argument("--min-steps", type=int, default=0, help="report: the rule's warm-up")
     parser.add_argument("--scale", type=float, default=1.0, help="checkpoints: shrinks random steps, F and N (tests)")
+    parser.add_argument("--every", type=int, default=5_000, help="checkpoints: env steps between two resumable saves")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
     import torch as th
