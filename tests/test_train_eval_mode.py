@@ -42,11 +42,8 @@ def record_modes(model: SPEQ, monkeypatch: pytest.MonkeyPatch, impl: str) -> lis
     return seen
 
 
-@pytest.mark.parametrize("target_dropout", [True, False])
-def test_online_updates_train_the_actor_and_the_critics(target_dropout: bool) -> None:
-    model = SPEQ(
-        "MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, policy_kwargs={"target_dropout": target_dropout})
-    )
+def record_critic_loss_modes(model: SPEQ) -> list[Modes]:
+    """The modes at each critic loss SPEQ computes itself (online, and in the reference phase)."""
     seen: list[Modes] = []
     critic_loss = model._critic_loss
 
@@ -55,6 +52,15 @@ def test_online_updates_train_the_actor_and_the_critics(target_dropout: bool) ->
         return critic_loss(*args, **kwargs)
 
     model._critic_loss = recording  # type: ignore[method-assign]
+    return seen
+
+
+@pytest.mark.parametrize("target_dropout", [True, False])
+def test_online_updates_train_the_actor_and_the_critics(target_dropout: bool) -> None:
+    model = SPEQ(
+        "MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, policy_kwargs={"target_dropout": target_dropout})
+    )
+    seen = record_critic_loss_modes(model)
     model.learn(100)
     assert seen and set(seen) == {(True, True, target_dropout)}
     assert modes(model) == (True, True, target_dropout)  # as SB3's SAC leaves them after train()
@@ -79,14 +85,7 @@ def test_a_phase_trains_the_critics_only_then_leaves_eval_mode(
 def test_an_actor_ablation_phase_trains_the_actor() -> None:
     model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, stabilization_updates="critic_actor"))
     model.learn(100)
-    seen: list[Modes] = []
-    critic_loss = model._critic_loss
-
-    def recording(*args, **kwargs):  # type: ignore[no-untyped-def]
-        seen.append(modes(model))
-        return critic_loss(*args, **kwargs)
-
-    model._critic_loss = recording  # type: ignore[method-assign]
+    seen = record_critic_loss_modes(model)
     model.stabilize(5)
     assert set(seen) == {(True, True, True)}
     assert modes(model) == (False, False, True)
