@@ -71,8 +71,9 @@ def main() -> None:
             t.append(clock())
             fast.optimizer.step()
             t.append(clock())
-            with th.no_grad():
-                th._foreach_lerp_(fast.target_params, fast.params, fast.tau)
+            with th.no_grad():  # critic_step's target update
+                for target, param in zip(fast.target_params, fast.params):
+                    target.lerp_(param, fast.tau)
             t.append(clock())
             if record:
                 for piece, start, stop in zip(PIECES, t, t[1:]):
