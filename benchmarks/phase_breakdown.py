@@ -21,8 +21,17 @@ import torch as th
 from sb3_speq.speq.fast_phase import FastStabilization
 from sb3_speq.speq.losses import target_subset
 
-PIECES = ("batch indices", "rows and noise", "dropout masks", "forward (compiled)", "loss read", "zero_grad",
-          "backward (compiled)", "Adam.step()", "target update")  # fmt: skip
+PIECES = (
+    "batch indices",
+    "rows and noise",
+    "dropout masks",
+    "forward (compiled)",
+    "loss read",
+    "zero_grad",
+    "backward (compiled)",
+    "Adam.step()",
+    "target update",
+)
 
 
 def main() -> None:
@@ -60,8 +69,18 @@ def main() -> None:
             masks = fast.critic.dropout_masks(fast.batch_size, sampler=fast.sampler)
             target_masks = fast.critic_target.dropout_masks(fast.batch_size, sampler=fast.target_sampler)
             t.append(clock())
-            loss = fast.loss_fn(fast.params, fast.target_params, rows, noise, masks, target_masks, fast.ent_coef,
-                                subset, fast.widths, fast.n_layers)  # fmt: skip
+            loss = fast.loss_fn(
+                fast.params,
+                fast.target_params,
+                rows,
+                noise,
+                masks,
+                target_masks,
+                fast.ent_coef,
+                subset,
+                fast.widths,
+                fast.n_layers,
+            )
             t.append(clock())
             loss.item()
             t.append(clock())
@@ -84,8 +103,10 @@ def main() -> None:
     fast.optimizer.zero_grad(set_to_none=True)  # nothing left attached to the critics
     total = sum(seconds.values())
     kind = "eager" if args.eager else "compiled"
-    print(f"{args.problem}-sized ({obs_dim}/{act_dim}), {kind}, {args.threads} threads, dropout {args.dropout}: "
-          f"{total / args.updates * 1e3:.2f} ms per update")  # fmt: skip
+    print(
+        f"{args.problem}-sized ({obs_dim}/{act_dim}), {kind}, {args.threads} threads, dropout {args.dropout}: "
+        f"{total / args.updates * 1e3:.2f} ms per update"
+    )
     print("| piece | us per update | share |")
     print("|---|---|---|")
     for piece, value in seconds.items():

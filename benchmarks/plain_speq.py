@@ -176,9 +176,17 @@ def main() -> None:
             checkpoint.parent.mkdir(parents=True, exist_ok=True)
             buffer = {k: v[:t] for k, v in buf.items()}
             state = {key: module.state_dict() for key, module in nets.items()} | {
-                "log_alpha": log_alpha.detach().clone(), "buffer": buffer, "numpy_rng": rng.bit_generator.state,
-                "torch_rng": th.get_rng_state(), "rows": rows, "updates": updates, "t": t, "phases": phases,
-                "elapsed": time.perf_counter() - start, "resumed_at": resumed_at}  # fmt: skip
+                "log_alpha": log_alpha.detach().clone(),
+                "buffer": buffer,
+                "numpy_rng": rng.bit_generator.state,
+                "torch_rng": th.get_rng_state(),
+                "rows": rows,
+                "updates": updates,
+                "t": t,
+                "phases": phases,
+                "elapsed": time.perf_counter() - start,
+                "resumed_at": resumed_at,
+            }
             th.save(state, checkpoint.with_suffix(".tmp"))
             checkpoint.with_suffix(".tmp").replace(checkpoint)
 
@@ -193,12 +201,26 @@ def main() -> None:
                 o, r, term, trunc, _ = eval_env.step(a * high)
                 total, done = total + float(r), term or trunc
             returns.append(total)
-        rows.append({"system": "plain_speq", "env": args.env, "seed": args.seed, "scale": 1.0, "budget_of": "",
-                     "env_steps": t, "gradient_steps": 2 * updates["critic"] + updates["actor"],
-                     "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(np.mean(returns)), 2),
-                     "std_return": round(float(np.std(returns)), 2), "phases": phases, "resumed_at": resumed_at})  # fmt: skip
-        print(f"{name}: {t} env steps, {phases} phases, return {rows[-1]['mean_return']}, "
-              f"{rows[-1]['wall_seconds']:.0f} s", flush=True)  # fmt: skip
+        rows.append(
+            {
+                "system": "plain_speq",
+                "env": args.env,
+                "seed": args.seed,
+                "scale": 1.0,
+                "budget_of": "",
+                "env_steps": t,
+                "gradient_steps": 2 * updates["critic"] + updates["actor"],
+                "wall_seconds": round(time.perf_counter() - start, 2),
+                "mean_return": round(float(np.mean(returns)), 2),
+                "std_return": round(float(np.std(returns)), 2),
+                "phases": phases,
+                "resumed_at": resumed_at,
+            }
+        )
+        print(
+            f"{name}: {t} env steps, {phases} phases, return {rows[-1]['mean_return']}, {rows[-1]['wall_seconds']:.0f} s",
+            flush=True,
+        )
 
     obs, _ = env.reset(seed=args.seed if first == 1 else int(rng.integers(2**31)))
     n_stored = first - 1  # transitions in the buffer

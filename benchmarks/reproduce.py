@@ -50,8 +50,14 @@ from typing import Any
 import numpy as np
 
 #: what the harness sets itself, so that --set cannot
-HARNESS_KEYS = {"seed": "--seeds", "device": "--device", "env": "--envs", "env_id": "--envs", "scale": "--scale",
-                "preset": "--systems"}  # fmt: skip
+HARNESS_KEYS = {
+    "seed": "--seeds",
+    "device": "--device",
+    "env": "--envs",
+    "env_id": "--envs",
+    "scale": "--scale",
+    "preset": "--systems",
+}
 #: the paper's order of systems in tables and legends
 ORDER = ["sac", "speq_no_phases", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
 FIELDS = [
@@ -201,8 +207,13 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         model.save(tmp / "model.zip")
         model.save_replay_buffer(tmp / "replay_buffer.pkl")
         th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
-        state = {"rows": rows, "phase_rows": phase_rows, "elapsed": time.perf_counter() - start, "resumed_at": resumed_at,
-                 "settings": recorded}  # fmt: skip
+        state = {
+            "rows": rows,
+            "phase_rows": phase_rows,
+            "elapsed": time.perf_counter() - start,
+            "resumed_at": resumed_at,
+            "settings": recorded,
+        }
         (tmp / "state.json").write_text(json.dumps(state))
         old = checkpoint.with_name(checkpoint.name + ".old")
         if checkpoint.exists():
@@ -214,13 +225,20 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
         rows.append(
             {
-                "system": system, "env": env_id, "seed": seed, "scale": scale, "budget_of": args["budget_of"] or "",
-                "env_steps": model.num_timesteps, "gradient_steps": model_gradient_count(model).total,
-                "wall_seconds": round(time.perf_counter() - start, 2), "mean_return": round(float(mean), 2),
-                "std_return": round(float(std), 2), "phases": getattr(model, "n_stabilization_phases", 0),
+                "system": system,
+                "env": env_id,
+                "seed": seed,
+                "scale": scale,
+                "budget_of": args["budget_of"] or "",
+                "env_steps": model.num_timesteps,
+                "gradient_steps": model_gradient_count(model).total,
+                "wall_seconds": round(time.perf_counter() - start, 2),
+                "mean_return": round(float(mean), 2),
+                "std_return": round(float(std), 2),
+                "phases": getattr(model, "n_stabilization_phases", 0),
                 "resumed_at": " ".join(map(str, resumed_at)),
             }
-        )  # fmt: skip
+        )
 
     class EvaluateAfterPhase(StabilizationCallback):
         """Evaluates the model as each phase left it, and keeps the phase's diagnostics."""
@@ -229,11 +247,15 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
             before = rows[-1]["mean_return"] if rows and rows[-1]["env_steps"] == model.num_timesteps else float("nan")
             evaluate()
             phase_rows.append(
-                {"phase": model.n_stabilization_phases, "env_steps": model.num_timesteps,
-                 **{k: round(stats[k], 4) for k in PHASE_FIELDS[2 : PHASE_FIELDS.index("return_before")]},
-                 "return_before": before, "return_after": rows[-1]["mean_return"],
-                 **{k: round(stats.get(k, float("nan")), 4) for k in EARLY_STOP_FIELDS}}
-            )  # fmt: skip
+                {
+                    "phase": model.n_stabilization_phases,
+                    "env_steps": model.num_timesteps,
+                    **{k: round(stats[k], 4) for k in PHASE_FIELDS[2 : PHASE_FIELDS.index("return_before")]},
+                    "return_before": before,
+                    "return_after": rows[-1]["mean_return"],
+                    **{k: round(stats.get(k, float("nan")), 4) for k in EARLY_STOP_FIELDS},
+                }
+            )
 
     class Evaluate(BaseCallback):
         def _on_step(self) -> bool:
@@ -416,8 +438,9 @@ def final_rows(rows: list[dict]) -> dict[tuple[str, str, int], dict]:
         if key not in final or r["env_steps"] >= final[key]["env_steps"]:  # the last row of a run wins
             final[key] = r
     for key, last in final.items():
-        at_end = [r["mean_return"] for r in rows if (r["system"], r["env"], r["seed"]) == key
-                  and r["env_steps"] == last["env_steps"]]  # fmt: skip
+        at_end = [
+            r["mean_return"] for r in rows if (r["system"], r["env"], r["seed"]) == key and r["env_steps"] == last["env_steps"]
+        ]
         final[key] = {**last, "end_mean": float(np.mean(at_end)), "end_evals": len(at_end)}
     return final
 
@@ -490,8 +513,12 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
                 lo, hi = difference_ci(x, y)
                 differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | [{lo:,.1f}, {hi:,.1f}] |")
     if differences:
-        lines += ["", "What the phases and the critics add (difference of mean scores, 95% bootstrap interval, "
-                  "seeds resampled within each system):", ""]  # fmt: skip
+        lines += [
+            "",
+            "What the phases and the critics add (difference of mean scores, 95% bootstrap interval, "
+            "seeds resampled within each system):",
+            "",
+        ]
         lines += ["| env | difference | mean | 95% interval |", "|---|---|---|---|", *differences]
     return lines
 
@@ -518,35 +545,52 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     scales = sorted({r["scale"] for r in rows})
 
     # Scores are normalised per env by the best final mean over systems, for the aggregate
-    best = {e: max(np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s]) for s in systems
-                   if any(k[1] == e and k[0] == s for k in final)) for e in envs}  # fmt: skip
+    best = {
+        e: max(
+            np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s])
+            for s in systems
+            if any(k[1] == e and k[0] == s for k in final)
+        )
+        for e in envs
+    }
     # the aggregate compares the systems on the envs where every one of them ran: an env that one system
     # lacks would give the others a normalised 1.0 of their own
     compared = [e for e in envs if all(any(k[:2] == (s, e) for k in final) for s in systems)] or envs
     left_out = f"; left out of the aggregate, not run by every system: {', '.join(sorted(set(envs) - set(compared)))}"
-    lines = [f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(compared)}"
-             + (left_out if len(compared) < len(envs) else "") + ")", ""]  # fmt: skip
+    lines = [
+        f"# Results (scale {', '.join(map(str, scales))}; envs: {', '.join(compared)}"
+        + (left_out if len(compared) < len(envs) else "")
+        + ")",
+        "",
+    ]
     minutes_label = "minutes (measured alike)" if timing else "wall minutes"
-    lines += [f"Score: {SCORE_RULE}. +-: the sample std (ddof = 1) over runs. Normalised IQM: the interquartile mean "
-              "of score / the best system's mean on that env, with a 95% bootstrap interval that resamples seeds "
-              "within each env (2,000 resamples).", ""]  # fmt: skip
+    lines += [
+        f"Score: {SCORE_RULE}. +-: the sample std (ddof = 1) over runs. Normalised IQM: the interquartile mean "
+        "of score / the best system's mean on that env, with a 95% bootstrap interval that resamples seeds "
+        "within each env (2,000 resamples).",
+        "",
+    ]
     lines += [f"| system | gradient steps | {minutes_label} | final score mean +- std | normalised IQM [95% CI] | runs |"]
     lines += ["|---|---|---|---|---|---|"]
     summary = {}
     for s in systems:
         runs = [v for k, v in final.items() if k[0] == s and k[1] in compared]
         scores = np.array([v["mean_return"] for v in runs])
-        by_env = [np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e])
-                  for e in compared]  # fmt: skip
+        by_env = [
+            np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e]) for e in compared
+        ]
         by_env = [g for g in by_env if len(g)]
         normalised = np.concatenate(by_env)
         lo, hi = bootstrap_ci(by_env, iqm)
         summary[s] = {
             "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
             "minutes": float(np.mean([v["minutes"] for v in runs])),
-            "score_mean": float(scores.mean()), "score_std": sample_std(scores),
-            "iqm": iqm(normalised), "iqm_ci": [lo, hi], "runs": len(runs),
-        }  # fmt: skip
+            "score_mean": float(scores.mean()),
+            "score_std": sample_std(scores),
+            "iqm": iqm(normalised),
+            "iqm_ci": [lo, hi],
+            "runs": len(runs),
+        }
         m = summary[s]
         lines.append(
             f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | "
@@ -564,8 +608,11 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     budget_rows = [r for r in rows if r["budget_of"]]
     # the budget's own system, run without a budget, ends exactly on it: it belongs in the comparison
     budgeted = {(r["system"], r["env"]) for r in budget_rows}
-    budget_rows += [r for r in main_rows if r["system"] in {b["budget_of"] for b in budget_rows}
-                    and (r["system"], r["env"]) not in budgeted]  # fmt: skip
+    budget_rows += [
+        r
+        for r in main_rows
+        if r["system"] in {b["budget_of"] for b in budget_rows} and (r["system"], r["env"]) not in budgeted
+    ]
     if budget_rows:
         # Figure 3 as a table: every system stopped at the same gradient budget
         last: dict[tuple[str, str, int], dict] = {}
@@ -576,8 +623,12 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
         budget_envs = sorted({k[1] for k in last})
         budget_systems = sorted({k[0] for k in last}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
         budget_of = sorted({r["budget_of"] for r in budget_rows if r["budget_of"]})
-        lines += ["", f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
-                  "and the env steps each system reached within the budget", ""]  # fmt: skip
+        lines += [
+            "",
+            f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
+            "and the env steps each system reached within the budget",
+            "",
+        ]
         lines += ["| system | " + " | ".join(f"{e} score | {e} env steps" for e in budget_envs) + " | gradient steps |"]
         lines += ["|---|" + "---|---|" * len(budget_envs) + "---|"]
         for s in budget_systems:
@@ -586,8 +637,7 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
                 runs = [v for k, v in last.items() if k[0] == s and k[1] == e]
                 if runs:
                     scores = [v["mean_return"] for v in runs]
-                    cells += [f"{mean_std(scores)} ({len(runs)})",
-                              f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]  # fmt: skip
+                    cells += [f"{mean_std(scores)} ({len(runs)})", f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]
                 else:
                     cells += ["-", "-"]
             grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
@@ -642,13 +692,19 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
     curves("minutes", main_systems, "Score against minutes", "score_vs_minutes.png")
     if budget_rows:
-        curves("gradient_steps", budget_systems,
-               "Figure 3: all systems at SPEQ's gradient budget", "figure3_equal_budget.png", budget=True)  # fmt: skip
+        curves(
+            "gradient_steps",
+            budget_systems,
+            "Figure 3: all systems at SPEQ's gradient budget",
+            "figure3_equal_budget.png",
+            budget=True,
+        )
     sweep = [s for s in ["droq_utd2", "droq_utd3", "droq_utd9", "droq", "speq"] if s in systems]
     if len(sweep) > 2:
         curves("env_steps", sweep, "Figure 4: DroQ UTD sweep against SPEQ", "figure4_droq_utd_sweep.png")
-    ablations = [s for s in ["sac", "speq", "speq_no_dropout", "speq_ensemble", "speq_policy_too", "speq_policy_only"]
-                 if s in systems]  # fmt: skip
+    ablations = [
+        s for s in ["sac", "speq", "speq_no_dropout", "speq_ensemble", "speq_policy_too", "speq_policy_only"] if s in systems
+    ]
     if any(s.startswith("speq_") for s in ablations):
         curves("env_steps", ablations, "Ablations", "ablations.png")
 
@@ -786,8 +842,10 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
 
     by_env: dict[tuple[str, str], list[list[dict]]] = {}
     for (system, env, seed), phase_rows in load_phases(out).items():
-        run = sorted((r for r in rows if (r["system"], r["env"], str(r["seed"])) == (system, env, seed)),
-                     key=lambda r: (r["env_steps"], r["gradient_steps"]))  # fmt: skip
+        run = sorted(
+            (r for r in rows if (r["system"], r["env"], str(r["seed"])) == (system, env, seed)),
+            key=lambda r: (r["env_steps"], r["gradient_steps"]),
+        )
         for p in phase_rows:  # the actor is frozen in a phase: its effect shows in the evaluation after
             later = [r for r in run if r["env_steps"] > p["env_steps"]]
             p["return_next"] = later[0]["mean_return"] if later else float("nan")
@@ -803,15 +861,18 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
             axes[0].errorbar(steps, bias.mean(0), yerr=std_or_none(bias), marker="o", capsize=3, color=color, label=label)
         gaps = np.array([[r["next_steps"] for r in run[:n]] for run in runs], dtype=float)
         after = f"{int(np.nanmax(gaps)):,} env steps after the phase" if np.isfinite(gaps).any() else "after the phase"
-        for key, label, color in (("return_before", "at the phase (the actor is frozen in it)", "C0"),
-                                  ("return_next", after, "C2")):  # fmt: skip
+        for key, label, color in (
+            ("return_before", "at the phase (the actor is frozen in it)", "C0"),
+            ("return_next", after, "C2"),
+        ):
             ret = np.array([[r[key] for r in run[:n]] for run in runs])
             axes[1].errorbar(steps, ret.mean(0), yerr=std_or_none(ret), marker="o", capsize=3, color=color, label=label)
         mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
         axes[0].axhline(0.0, color="grey", lw=0.8)
         axes[0].set_ylabel("Q-bias: mean Q(s, a) - discounted MC return")
-        axes[0].set_title(f"critics on the buffer's last 10 episodes (MC return {np.nanmean(mc[:, -1]):.0f} at the end)",
-                          fontsize=9)  # fmt: skip
+        axes[0].set_title(
+            f"critics on the buffer's last 10 episodes (MC return {np.nanmean(mc[:, -1]):.0f} at the end)", fontsize=9
+        )
         axes[1].set_ylabel(AXIS_LABELS["mean_return"])
         for ax in axes:
             ax.set_xlabel("env steps (phase at this step)")
@@ -952,19 +1013,29 @@ def main() -> None:
     run.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     run.add_argument("--device", default="cpu")
     run.add_argument(
-        "--no-checkpoint", dest="checkpoint", action="store_false",
+        "--no-checkpoint",
+        dest="checkpoint",
+        action="store_false",
         help="do not save <out>/checkpoints/<run>/ at each evaluation (by default an interrupted run continues from it)",
-    )  # fmt: skip
+    )
     run.add_argument(
-        "--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
+        "--set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="overrides",
         help="constructor arguments that win over every preset's (Python literals, e.g. "
         "'early_stopping=dict(min_steps=35000)', merged into the preset's dict); needs --tag; a run resumes or "
         "is skipped only with the settings it was made with",
-    )  # fmt: skip
+    )
     run.add_argument(
-        "--env-set", nargs="+", default=[], metavar="KEY=VALUE", dest="env_kwargs",
+        "--env-set",
+        nargs="+",
+        default=[],
+        metavar="KEY=VALUE",
+        dest="env_kwargs",
         help="gym.make arguments for training and evaluation (e.g. include_cfrc_ext_in_observation=False); needs --tag",
-    )  # fmt: skip
+    )
     run.add_argument("--tag", default="", help="names the --set / --env-set variant: its runs are <system>+<tag>")
     run.add_argument("--out", default="benchmarks/results/reproduce")
     run.add_argument(
@@ -978,10 +1049,12 @@ def main() -> None:
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
     rep.add_argument(
-        "--minutes", type=Path, default=None,
+        "--minutes",
+        type=Path,
+        default=None,
         help="minutes.json of benchmarks/end_to_end.py: minutes measured alike for every system (default: the runs' "
         "own wall clocks)",
-    )  # fmt: skip
+    )
     args = parser.parse_args()
     out = Path(args.out)
     if args.command == "report":

@@ -39,11 +39,24 @@ stable_baselines3.sac.SAC = SAC
 '''
 
 MODULES = [
-    "test_run.py", "test_save_load.py", "test_train_eval_mode.py", "test_deterministic.py", "test_predict.py",
-    "test_callbacks.py", "test_cnn.py", "test_dict_env.py", "test_her.py", "test_sde.py", "test_vec_normalize.py",
-    "test_custom_policy.py", "test_n_step_replay.py", "test_spaces.py", "test_tensorboard.py", "test_identity.py",
+    "test_run.py",
+    "test_save_load.py",
+    "test_train_eval_mode.py",
+    "test_deterministic.py",
+    "test_predict.py",
+    "test_callbacks.py",
+    "test_cnn.py",
+    "test_dict_env.py",
+    "test_her.py",
+    "test_sde.py",
+    "test_vec_normalize.py",
+    "test_custom_policy.py",
+    "test_n_step_replay.py",
+    "test_spaces.py",
+    "test_tensorboard.py",
+    "test_identity.py",
     "test_gae.py",
-]  # fmt: skip
+]
 
 
 def main() -> int:

@@ -44,10 +44,16 @@ class ReferenceCritic(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, hidden: int, dropout: float):
         super().__init__()
         self.net = nn.Sequential(
-            nn.Linear(obs_dim + act_dim, hidden), nn.Dropout(dropout), nn.LayerNorm(hidden), nn.ReLU(),
-            nn.Linear(hidden, hidden), nn.Dropout(dropout), nn.LayerNorm(hidden), nn.ReLU(),
+            nn.Linear(obs_dim + act_dim, hidden),
+            nn.Dropout(dropout),
+            nn.LayerNorm(hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.Dropout(dropout),
+            nn.LayerNorm(hidden),
+            nn.ReLU(),
             nn.Linear(hidden, 1),
-        )  # fmt: skip
+        )
 
     def forward(self, obs: th.Tensor, act: th.Tensor) -> th.Tensor:
         return self.net(th.cat([obs, act], dim=1))

@@ -54,8 +54,15 @@ def main() -> None:
         policy = self.metric()
         self.settings = settings
         bias = q_bias(self.model)
-        rows.append({"update": step, "td": self.curve[-1][1], "policy": policy, "q_bias": bias["bias"],
-                     "normalized_q_bias": bias["normalized_bias"]})  # fmt: skip
+        rows.append(
+            {
+                "update": step,
+                "td": self.curve[-1][1],
+                "policy": policy,
+                "q_bias": bias["bias"],
+                "normalized_q_bias": bias["normalized_bias"],
+            }
+        )
         print(" | ".join(f"{v:.4g}" if isinstance(v, float) else str(v) for v in rows[-1].values()), flush=True)
         return stop
 
@@ -78,8 +85,11 @@ def plot(rows: list[dict[str, float]], path: str, title: str) -> None:
     import matplotlib.pyplot as plt
 
     updates = [row["update"] for row in rows]
-    series = [("td", "held-out TD error (\"td\")"), ("policy", "held-out policy loss (\"policy\")"),
-              ("q_bias", "Q-bias against the MC return")]  # fmt: skip
+    series = [
+        ("td", 'held-out TD error ("td")'),
+        ("policy", 'held-out policy loss ("policy")'),
+        ("q_bias", "Q-bias against the MC return"),
+    ]
     fig, axes = plt.subplots(1, len(series), figsize=(11, 3.2))
     for ax, (key, label) in zip(axes, series):
         ax.plot(updates, [row[key] for row in rows], marker="o", markersize=3)

@@ -43,10 +43,12 @@ def main() -> None:
     parser.add_argument("--storage", default=None, help="journal .log file or database URL")
     parser.add_argument("--study-name", default=None, help="default with --storage: speq-<env>")
     parser.add_argument(
-        "--heartbeat", type=int, default=HEARTBEAT_INTERVAL,
+        "--heartbeat",
+        type=int,
+        default=HEARTBEAT_INTERVAL,
         help="database storage: seconds between heartbeats; a killed worker's trial fails after two missed ones "
         "and is retried (0: off)",
-    )  # fmt: skip
+    )
     parser.add_argument("--plot", default="pareto_front.png")
     parser.add_argument("--early-stopping", choices=["off", "on", "both"], default="off")
     args = parser.parse_args()
@@ -144,8 +146,12 @@ def main() -> None:
         ax.scatter([t.values[1] for t in done], [t.values[0] for t in done], c=color, alpha=0.25, s=14)
         ax.plot([t.values[1] for t in front], [t.values[0] for t in front], "o-", color=color, label=f"Pareto front, {label}")
         for t in front:
-            ax.annotate(f"F={t.params['stabilization_freq']}\nN={t.params['stabilization_steps']}", (t.values[1], t.values[0]),
-                        fontsize=6, color=color)  # fmt: skip
+            ax.annotate(
+                f"F={t.params['stabilization_freq']}\nN={t.params['stabilization_steps']}",
+                (t.values[1], t.values[0]),
+                fontsize=6,
+                color=color,
+            )
     ax.set_xlabel(
         args.cost.replace("_", " ") + (" (each network update counted once)" if args.cost == "gradient_steps" else "")
     )

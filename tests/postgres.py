@@ -58,8 +58,11 @@ def postgres_server() -> Iterator[dict[str, str | int]]:
         server = {"host": "127.0.0.1", "port": port, "user": USER, "password": PASSWORD, "url": url, "root": str(root)}
         yield server
     finally:
-        subprocess.run(_as_server_user([str(folder / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]),
-                       capture_output=True, check=False)  # fmt: skip
+        subprocess.run(
+            _as_server_user([str(folder / "pg_ctl"), "-D", str(data), "-m", "immediate", "stop"]),
+            capture_output=True,
+            check=False,
+        )
         time.sleep(0.2)
         shutil.rmtree(root, ignore_errors=True)
 
@@ -68,7 +71,13 @@ def create_database(server: dict, name: str) -> str:
     """A fresh database on ``server``; returns its URL."""
     import psycopg
 
-    with psycopg.connect(host=server["host"], port=server["port"], user=server["user"], password=server["password"],
-                         dbname="postgres", autocommit=True) as conn:  # fmt: skip
+    with psycopg.connect(
+        host=server["host"],
+        port=server["port"],
+        user=server["user"],
+        password=server["password"],
+        dbname="postgres",
+        autocommit=True,
+    ) as conn:
         conn.execute(f'CREATE DATABASE "{name}"')
     return f"postgresql+psycopg://{server['user']}:{server['password']}@{server['host']}:{server['port']}/{name}"

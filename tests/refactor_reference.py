@@ -63,8 +63,14 @@ def run(case: str) -> dict[str, np.ndarray]:
         for key, value in module.state_dict().items():
             out[f"{case}/{name}/{key}"] = value.detach().numpy().copy()
     out[f"{case}/log_ent_coef"] = model.log_ent_coef.detach().numpy().copy()
-    counters = ("num_timesteps", "n_stabilization_phases", "critic_updates_online", "critic_updates_stabilization",
-                "actor_updates", "total_gradient_steps")  # fmt: skip
+    counters = (
+        "num_timesteps",
+        "n_stabilization_phases",
+        "critic_updates_online",
+        "critic_updates_stabilization",
+        "actor_updates",
+        "total_gradient_steps",
+    )
     for key in counters:
         out[f"{case}/counter/{key}"] = np.array(getattr(model, key))
     for i, stats in enumerate(phases):

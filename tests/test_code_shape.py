@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import ast
+import io
+import re
+import tokenize
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sb3_speq"
@@ -67,10 +70,13 @@ def test_only_speq_py_writes_the_model_s_attributes() -> None:
 
 
 def test_no_code_is_packed_behind_fmt_skip() -> None:
-    marked = [
-        f"{p.relative_to(PACKAGE)}:{i}"
-        for p in PACKAGE.rglob("*.py")
-        for i, line in enumerate(p.read_text().splitlines(), 1)
-        if "fmt: skip" in line or "fmt: off" in line
-    ]
+    # every Python file of the repository is laid out by ruff format: no comment switches it off
+    root = PACKAGE.parent
+    files = [p for folder in ("sb3_speq", "benchmarks", "examples", "tests") for p in (root / folder).rglob("*.py")]
+    marked = []
+    for path in files:
+        for token in tokenize.generate_tokens(io.StringIO(path.read_text()).readline):
+            if token.type == tokenize.COMMENT and re.search(r"fmt:\s*(skip|off)", token.string):
+                marked.append(f"{path.relative_to(root)}:{token.start[0]}")
+    assert len(files) > 50
     assert marked == []

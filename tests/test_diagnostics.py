@@ -11,9 +11,14 @@ from sb3_speq.speq.callbacks import StabilizationCallback
 
 def _model(gamma: float = 0.5) -> SPEQ:
     return SPEQ(
-        "MlpPolicy", "Pendulum-v1", gamma=gamma, learning_starts=0, stabilization_freq=0, seed=0,
+        "MlpPolicy",
+        "Pendulum-v1",
+        gamma=gamma,
+        learning_starts=0,
+        stabilization_freq=0,
+        seed=0,
         policy_kwargs={"net_arch": [16], "dropout_rate": 0.5},
-    )  # fmt: skip
+    )
 
 
 def _add_episode(model: SPEQ, rewards: list[float], truncated: bool, rng: np.random.Generator) -> None:
@@ -60,9 +65,13 @@ def test_q_bias_without_complete_episode_is_nan():
     model = _model()
     rng = np.random.default_rng(0)
     model.replay_buffer.add(
-        np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros((1, 1), np.float32),
-        np.array([1.0]), np.array([False]), [{}],
-    )  # fmt: skip
+        np.zeros((1, 3), np.float32),
+        np.zeros((1, 3), np.float32),
+        np.zeros((1, 1), np.float32),
+        np.array([1.0]),
+        np.array([False]),
+        [{}],
+    )
     assert q_bias(model)["n_states"] == 0 and np.isnan(q_bias(model)["bias"])
     _add_episode(model, [1.0], truncated=False, rng=rng)
     assert q_bias(model)["n_states"] == 2  # the open transition belongs to the episode that ends here
@@ -76,9 +85,14 @@ def test_phase_hook_sees_every_phase_and_replaces_the_default_schedule():
             seen.append((self.model.num_timesteps, self.model.n_stabilization_phases, stats))
 
     model = SPEQ(
-        "MlpPolicy", "Pendulum-v1", learning_starts=100, stabilization_freq=100, stabilization_steps=20, seed=0,
+        "MlpPolicy",
+        "Pendulum-v1",
+        learning_starts=100,
+        stabilization_freq=100,
+        stabilization_steps=20,
+        seed=0,
         policy_kwargs={"net_arch": [16]},
-    )  # fmt: skip
+    )
     model.learn(300, callback=[Record()])
     assert [(t, p) for t, p, _ in seen] == [(100, 1), (200, 2), (300, 3)]
     assert model.n_stabilization_phases == 3, "no second, default schedule ran beside the user's"

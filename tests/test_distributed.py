@@ -38,8 +38,20 @@ ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", "SB3_SPEQ_HEARTBEAT_INTERVAL": "1"}
 ZOO = str(Path(sys.executable).parent / "rl_zoo3")
 TINY = ["learning_starts:100", "policy_kwargs:dict(net_arch=[32])"]
-TUNE = [sys.executable, str(ROOT / "examples" / "tune_speq.py"), "--learning-starts", "100", "--freq-range", "100", "200",
-        "--steps-range", "10", "30", "--eval-episodes", "1"]  # fmt: skip
+TUNE = [
+    sys.executable,
+    str(ROOT / "examples" / "tune_speq.py"),
+    "--learning-starts",
+    "100",
+    "--freq-range",
+    "100",
+    "200",
+    "--steps-range",
+    "10",
+    "30",
+    "--eval-episodes",
+    "1",
+]
 COMPLETE, FAIL, RUNNING = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL, optuna.trial.TrialState.RUNNING)
 
 
@@ -69,9 +81,31 @@ def finished_trials(output: str) -> list[int]:
 
 def test_rl_zoo_workers_started_at_once_fill_one_study_then_retrain_its_best(server: dict, tmp_path: Path) -> None:
     url = create_database(server, "zoo")  # fresh: the workers race to create Optuna's tables
-    command = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "-optimize", "--n-trials", "2",
-               "--n-evaluations", "1", "--eval-episodes", "1", "--storage", url, "--study-name", "zoo", "-f", "logs",
-               "-params", *TINY]  # fmt: skip
+    command = [
+        ZOO,
+        "train",
+        "--algo",
+        "speq",
+        "--env",
+        "Pendulum-v1",
+        "-n",
+        "300",
+        "-optimize",
+        "--n-trials",
+        "2",
+        "--n-evaluations",
+        "1",
+        "--eval-episodes",
+        "1",
+        "--storage",
+        url,
+        "--study-name",
+        "zoo",
+        "-f",
+        "logs",
+        "-params",
+        *TINY,
+    ]
     outputs = finish([start(command, tmp_path) for _ in range(3)])
     study = optuna.load_study(study_name="zoo", storage=url)
     numbers = sorted(t.number for t in study.trials)
@@ -79,8 +113,26 @@ def test_rl_zoo_workers_started_at_once_fill_one_study_then_retrain_its_best(ser
     assert numbers == list(range(6)) and sorted(n for out in outputs for n in finished_trials(out)) == numbers
     best = study.best_trial
     # RL Zoo's --trial-id retrains it with its parameters (through the package's converter)
-    retrain = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "--storage", url, "--study-name", "zoo",
-               "--trial-id", str(best.number), "-f", "best", "-params", "learning_starts:100"]  # fmt: skip
+    retrain = [
+        ZOO,
+        "train",
+        "--algo",
+        "speq",
+        "--env",
+        "Pendulum-v1",
+        "-n",
+        "300",
+        "--storage",
+        url,
+        "--study-name",
+        "zoo",
+        "--trial-id",
+        str(best.number),
+        "-f",
+        "best",
+        "-params",
+        "learning_starts:100",
+    ]
     finish([start(retrain, tmp_path)])
     model = SPEQ.load(tmp_path / "best" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
     assert (model.stabilization_freq, model.stabilization_steps) == (
@@ -108,12 +160,47 @@ def test_a_killed_worker_s_trial_fails_and_is_retried(server: dict, entry: str, 
     url = create_database(server, f"killed_{entry}")
     # trials of several seconds, heartbeats every second (SB3_SPEQ_HEARTBEAT_INTERVAL for rl_zoo3): stale after 2 s
     if entry == "tune_speq":
-        command = [*TUNE, "--steps", "3000", "--trials", "2", "--storage", url, "--study-name", "killed", "--heartbeat", "1",
-                   "--plot", "f.png"]  # fmt: skip
+        command = [
+            *TUNE,
+            "--steps",
+            "3000",
+            "--trials",
+            "2",
+            "--storage",
+            url,
+            "--study-name",
+            "killed",
+            "--heartbeat",
+            "1",
+            "--plot",
+            "f.png",
+        ]
     else:
-        command = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "2000", "-optimize", "--n-trials", "1",
-                   "--n-evaluations", "1", "--eval-episodes", "1", "--storage", url, "--study-name", "killed", "-f", "logs",
-                   "-params", *TINY]  # fmt: skip
+        command = [
+            ZOO,
+            "train",
+            "--algo",
+            "speq",
+            "--env",
+            "Pendulum-v1",
+            "-n",
+            "2000",
+            "-optimize",
+            "--n-trials",
+            "1",
+            "--n-evaluations",
+            "1",
+            "--eval-episodes",
+            "1",
+            "--storage",
+            url,
+            "--study-name",
+            "killed",
+            "-f",
+            "logs",
+            "-params",
+            *TINY,
+        ]
     victim = start(command, tmp_path)
     storage = open_storage(url, heartbeat_interval=None)
     deadline = time.monotonic() + 120
@@ -157,11 +244,35 @@ def test_a_bad_storage_is_a_clear_error_and_creates_nothing(server: dict, case: 
     with pytest.raises(StorageError, match=message):
         open_storage(bad_url)
     # the same error from both entry points, before any trial
-    result = subprocess.run([*TUNE, "--storage", bad_url, "--study-name", "s"], cwd=tmp_path, env=ENV, capture_output=True,
-                            text=True, timeout=120, check=False)  # fmt: skip
+    result = subprocess.run(
+        [*TUNE, "--storage", bad_url, "--study-name", "s"],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert result.returncode != 0 and re.search(message, result.stderr), result.stderr[-2000:]
-    zoo = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "-optimize", "--n-trials", "1", "--storage",
-           bad_url, "--study-name", "s", "-f", "logs"]  # fmt: skip
+    zoo = [
+        ZOO,
+        "train",
+        "--algo",
+        "speq",
+        "--env",
+        "Pendulum-v1",
+        "-n",
+        "300",
+        "-optimize",
+        "--n-trials",
+        "1",
+        "--storage",
+        bad_url,
+        "--study-name",
+        "s",
+        "-f",
+        "logs",
+    ]
     result = subprocess.run(zoo, cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode != 0 and re.search(message, result.stdout + result.stderr)
     assert optuna.get_all_study_summaries(open_storage(url)) == []  # nothing half-created
@@ -175,8 +286,15 @@ def test_a_study_with_other_directions_is_refused_and_left_as_it_was(server: dic
         StorageError, match=r"study 'existing' exists with directions \['maximize'\], not \['maximize', 'minimize'\]"
     ):
         open_study(url, "existing", ["maximize", "minimize"])
-    result = subprocess.run([*TUNE, "--storage", url, "--study-name", "existing"], cwd=tmp_path, env=ENV, capture_output=True,
-                            text=True, timeout=120, check=False)  # fmt: skip
+    result = subprocess.run(
+        [*TUNE, "--storage", url, "--study-name", "existing"],
+        cwd=tmp_path,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert result.returncode != 0 and "exists with directions" in result.stderr
     again = optuna.load_study(study_name="existing", storage=url)
     assert [d.name for d in again.directions] == ["MAXIMIZE"] and len(again.trials) == 1

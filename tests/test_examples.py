@@ -57,14 +57,23 @@ def _tune(*args: str, ok: bool = True) -> str:
         [
             sys.executable,
             str(ROOT / "examples" / "tune_speq.py"),
-            "--learning-starts", "100", "--freq-range", "100", "200", "--steps-range", "10", "30",
-            "--eval-episodes", "1", *args,
+            "--learning-starts",
+            "100",
+            "--freq-range",
+            "100",
+            "200",
+            "--steps-range",
+            "10",
+            "30",
+            "--eval-episodes",
+            "1",
+            *args,
         ],
         capture_output=True,
         text=True,
         timeout=600,
         check=False,
-    )  # fmt: skip
+    )
     if not ok:
         assert result.returncode != 0
         return result.stderr
@@ -82,8 +91,18 @@ def test_tune_example_writes_a_pareto_front(tmp_path: Path) -> None:
 def test_tune_example_resumes_a_study_to_its_total(tmp_path: Path) -> None:
     storage = tmp_path / "study.log"
     for trials in ("1", "2", "2"):  # the last run finds the study full and runs nothing
-        _tune("--steps", "200", "--trials", trials, "--storage", str(storage), "--study-name", "resume",
-              "--plot", str(tmp_path / "front.png"))  # fmt: skip
+        _tune(
+            "--steps",
+            "200",
+            "--trials",
+            trials,
+            "--storage",
+            str(storage),
+            "--study-name",
+            "resume",
+            "--plot",
+            str(tmp_path / "front.png"),
+        )
     import optuna
     from optuna.storages import JournalStorage
     from optuna.storages.journal import JournalFileBackend

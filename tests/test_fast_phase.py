@@ -88,8 +88,11 @@ def test_target_dropout_setting_reaches_the_fast_phase(monkeypatch: pytest.Monke
 
     monkeypatch.setattr(fast_phase, "phase_loss", recording)
     for target_dropout in (True, False):
-        model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, stabilization_compile=False,
-                                                               policy_kwargs={"target_dropout": target_dropout}))  # fmt: skip
+        model = SPEQ(
+            "MlpPolicy",
+            "Pendulum-v1",
+            **tiny_kwargs(stabilization_freq=0, stabilization_compile=False, policy_kwargs={"target_dropout": target_dropout}),
+        )
         model.learn(60)
         model.stabilize(2)
     assert seen == [(True, True), (True, True), (True, False), (True, False)]

@@ -141,8 +141,9 @@ def test_changed_settings_refuse_to_resume_or_skip(tmp_path: Path) -> None:
     # the same tag with other settings: neither skipped as done nor resumed, and it says why
     error = refused("run", "--set", "policy_kwargs=dict(net_arch=[8])", *variant)
     assert "speq+small__Pendulum-v1__0" in error and "other settings" in error and "net_arch" in error
-    assert "other settings" in refused("run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant[:-6], "--steps", "400",
-                                       *COMMON[6:], *out)  # fmt: skip
+    assert "other settings" in refused(
+        "run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant[:-6], "--steps", "400", *COMMON[6:], *out
+    )
     assert "(done)" in harness("run", "--set", "policy_kwargs=dict(net_arch=[16])", *variant).stdout
 
 
@@ -219,9 +220,17 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     }
     write_runs(tmp_path, runs)
     # minutes measured alike: 1 ms a random step, 2 ms an online step (DroQ 8), 1 ms a phase update
-    timing = [{"system": s, "env": "A-v0", "t_random": 1.0, "t_online": 8.0 if s == "droq" else 2.0,
-               "t_update": 1.0 if s == "speq" else 0.0, "compile": 60.0 if s == "speq" else 0.0}
-              for s in ("sac", "speq_no_phases", "speq", "droq")]  # fmt: skip
+    timing = [
+        {
+            "system": s,
+            "env": "A-v0",
+            "t_random": 1.0,
+            "t_online": 8.0 if s == "droq" else 2.0,
+            "t_update": 1.0 if s == "speq" else 0.0,
+            "compile": 60.0 if s == "speq" else 0.0,
+        }
+        for s in ("sac", "speq_no_phases", "speq", "droq")
+    ]
     (tmp_path / "minutes.json").write_text(json.dumps({"rows": timing}))
     table = harness("report", "--out", str(tmp_path), "--minutes", str(tmp_path / "minutes.json")).stdout
     # scores 200 and 400: mean 300, sample std 141.4 (the population std would be 100.0)

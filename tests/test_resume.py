@@ -14,8 +14,13 @@ from sb3_speq import SPEQ, StabilizationCallback
 
 def snippet_model(**overrides: object) -> SPEQ:
     """The model of the issue's snippets: F = 200, N = 50, 100 random steps."""
-    kwargs: dict = {"policy_kwargs": {"net_arch": [32, 32]}, "learning_starts": 100, "stabilization_freq": 200,
-                    "stabilization_steps": 50, "seed": 0}  # fmt: skip
+    kwargs: dict = {
+        "policy_kwargs": {"net_arch": [32, 32]},
+        "learning_starts": 100,
+        "stabilization_freq": 200,
+        "stabilization_steps": 50,
+        "seed": 0,
+    }
     return SPEQ("MlpPolicy", "Pendulum-v1", **{**kwargs, **overrides})
 
 
@@ -136,7 +141,9 @@ def test_load_checks_what_the_constructor_checks(overrides: dict, message: str, 
     snippet_model().save(tmp_path / "model")
     with pytest.raises(ValueError, match=message):
         SPEQ.load(tmp_path / "model", **overrides)
-    if not any(k.startswith("stabilization_") and k not in ("stabilization_freq", "stabilization_steps",
-                                                             "stabilization_impl") for k in overrides):  # fmt: skip
+    if not any(
+        k.startswith("stabilization_") and k not in ("stabilization_freq", "stabilization_steps", "stabilization_impl")
+        for k in overrides
+    ):
         with pytest.raises(ValueError, match=message):
             snippet_model(**overrides)
