@@ -22,8 +22,26 @@ from ray.cluster_utils import Cluster  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 RUN = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", "--envs", "Pendulum-v1", "--threads", "1"]
-# 50 random steps, a phase of 750 updates at 100 env steps, an evaluation of 1 episode every 10
-TINY = ["--seeds", "0", "1", "--systems", "sac", "speq", "--steps", "120", "--scale", "0.01", "--eval-episodes", "1"]
+# 50 random steps, a phase of 750 updates at 100 env steps, an evaluation of 1 episode every 10; 32-unit
+# networks (the variant "+small"): the cluster's plumbing is under test, not the paper's networks
+TINY = [
+    "--seeds",
+    "0",
+    "1",
+    "--systems",
+    "sac",
+    "speq",
+    "--steps",
+    "120",
+    "--scale",
+    "0.01",
+    "--eval-episodes",
+    "1",
+    "--set",
+    "policy_kwargs=dict(net_arch=[32])",
+    "--tag",
+    "small",
+]
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +93,7 @@ def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_pat
         assert table(ray_out / "runs" / f"{name}.csv", {"wall_seconds"}) == table(
             local_out / "runs" / f"{name}.csv", {"wall_seconds"}
         ), name
-        if name.startswith("speq"):
+        if name.startswith("speq+"):
             skip = {"seconds", "val_seconds"}
             assert table(ray_out / "phases" / f"{name}.csv", skip) == table(local_out / "phases" / f"{name}.csv", skip)
     report = subprocess.run(
@@ -85,7 +103,7 @@ def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_pat
         timeout=300,
         check=False,
     )
-    assert report.returncode == 0 and "| speq | Pendulum-v1 | 2 | 1.0 |" in report.stdout, report.stderr[-2000:]
+    assert report.returncode == 0 and "| speq+small | Pendulum-v1 | 2 | 1.0 |" in report.stdout, report.stderr[-2000:]
     # everything is done: a second run skips all four without starting Ray
     again = subprocess.run(
         [*RUN, *TINY, "--out", str(ray_out), "--ray", cluster.address],

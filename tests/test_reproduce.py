@@ -101,14 +101,15 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     settings = ["--systems", "speq", "--envs", "Pendulum-v1", "--seeds", "0", "--steps", "300", "--scale", "0.01"]
     command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", *settings]
     command += ["--eval-episodes", "1", "--eval-every", "50", "--out", str(tmp_path), "--threads", "1"]
-    state = tmp_path / "checkpoints" / "speq__Pendulum-v1__0" / "state.json"
+    command += ["--set", "policy_kwargs=dict(net_arch=[32])", "--tag", "small"]  # the schedule is under test
+    state = tmp_path / "checkpoints" / "speq+small__Pendulum-v1__0" / "state.json"
     first = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 600
     while not state.exists() and first.poll() is None and time.monotonic() < deadline:
         time.sleep(0.01)
     first.kill()
     first.wait()
-    csv_path = tmp_path / "runs" / "speq__Pendulum-v1__0.csv"
+    csv_path = tmp_path / "runs" / "speq+small__Pendulum-v1__0.csv"
     assert state.exists() and not csv_path.exists(), "the run must be stopped after a checkpoint, before its end"
     checkpointed = json.loads(state.read_text())["rows"][-1]["env_steps"]
     assert 0 < checkpointed < 300
