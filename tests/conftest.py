@@ -1,5 +1,11 @@
 from __future__ import annotations
 
+import os
+
+# one thread in every process the tests start (examples, the harness, RL Zoo): the suite runs two
+# test processes at once (pytest -n 2) on two cores, and more threads than cores only wait for each other
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
 import gymnasium as gym
 import numpy as np
 import pytest
