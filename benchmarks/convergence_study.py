@@ -8,11 +8,11 @@ have converged"), on checkpoints of SPEQ runs taken just before a phase:
         --out benchmarks/results/convergence_study
 
     # for one checkpoint: the candidate signals every --check-freq updates into a 75k phase, and
-    # where the rule would stop for each --tolerances
-    python benchmarks/convergence_study.py signals --env Hopper-v5 --at 20000 --out ...
+    # where the rule would stop for each --tolerances; the critics are saved after each --n updates
+    python benchmarks/convergence_study.py signals --env Hopper-v5 --at 20000 --n 10000 25000 50000 75000 --out ...
 
-    # for one checkpoint: phases of each N, each followed by 5,000 online env steps and an
-    # evaluation of 10 episodes
+    # for one checkpoint: from the critics after each N updates of that phase, 5,000 online env
+    # steps and an evaluation of 10 episodes (a phase of N is the first N updates of a phase of 75k)
     python benchmarks/convergence_study.py returns --env Hopper-v5 --at 20000 --n 10000 25000 50000 75000 --out ...
 
     python benchmarks/convergence_study.py report --out ...   # tables and figures
@@ -102,16 +102,28 @@ def probe_values(model: Any, probe: tuple[Any, Any]) -> Any:
         return th.stack(critic(*probe)).mean(dim=0)
 
 
+def snapshot_path(args: argparse.Namespace, at: int, n_updates: int) -> Path:
+    """The model after ``n_updates`` updates of the phase at checkpoint ``at`` (its buffer is the checkpoint's)."""
+    return Path(args.out) / "snapshots" / f"{checkpoint_name(args.env, at, args.seed)}__n{n_updates}"
+
+
 def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
-    """The candidate signals every ``--check-freq`` updates into a phase of ``--phase`` updates."""
+    """The candidate signals every ``--check-freq`` updates into a phase of ``--phase`` updates; snapshots at ``--n``."""
     import torch as th
     from stable_baselines3.common.utils import obs_as_tensor
 
     from sb3_speq.common.buffers import transitions
     from sb3_speq.common.diagnostics import q_bias
     from sb3_speq.speq.early_stopping import PROBE_SIZE
+    from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES
 
-    model = load(args, at)
+    wrong = [n for n in args.n if n % args.check_freq or n > args.phase]
+    if wrong:
+        raise SystemExit(f"--n {wrong}: each N must be a multiple of --check-freq {args.check_freq}, at most --phase")
+    # the pieces compiled when the whole phase would be ("auto" would run a piece of 1,000 eager)
+    model = load(args, at, stabilization_compile=args.phase >= COMPILE_MIN_UPDATES)
+    np.random.seed(args.seed)
+    th.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     buffer = model.replay_buffer
     pos = rng.integers(0, buffer.pos if not buffer.full else buffer.buffer_size, size=PROBE_SIZE)
@@ -120,7 +132,7 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
     rows: list[dict[str, float]] = []
     previous = probe_values(model, probe)
     bias = q_bias(model)
-    rows.append({"updates": 0, "change": float("nan"), "q_bias": bias["bias"], "loss": float("nan")})
+    rows.append({"updates": 0, "change": float("nan"), "q_bias": bias["bias"], "loss": float("nan"), "seconds": 0.0})
     started = time.perf_counter()
     for done in range(args.check_freq, args.phase + 1, args.check_freq):
         stats = model.stabilize(args.check_freq)  # one phase in pieces: the same updates, the same Adam state
@@ -128,7 +140,10 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
         change = float((values - previous).abs().mean() / values.abs().mean().clamp_min(1e-8))
         previous = values
         row = {"updates": done, "change": change, "q_bias": stats.q_bias_after, "loss": stats.critic_loss_end}
-        rows.append(row)
+        rows.append({**row, "seconds": stats.seconds})
+        if done in args.n:
+            snapshot_path(args, at, done).parent.mkdir(parents=True, exist_ok=True)
+            model.save(snapshot_path(args, at, done))
         print(f"{args.env} {at}: {done} updates, change {change:.4g}, Q-bias {stats.q_bias_after:.4g}", flush=True)
     seconds = time.perf_counter() - started
     return {"env": args.env, "at": at, "seed": args.seed, "check_freq": args.check_freq, "rows": rows, "seconds": seconds}
@@ -148,25 +163,31 @@ def stop_point(rows: list[dict[str, float]], tolerance: float, patience: int, ch
 
 
 def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
-    """For each N: the phase, then 5,000 online env steps without phases, then 10 evaluation episodes."""
+    """For each N: the critics after N updates (``signals``' snapshot), 5,000 online env steps, 10 evaluation episodes."""
     import gymnasium as gym
     import torch as th
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
+    from sb3_speq import SPEQ
+
+    missing = [n for n in args.n if not Path(f"{snapshot_path(args, at, n)}.zip").exists()]
+    if missing:
+        raise SystemExit(f"no snapshot after {missing} updates at {at}: run signals with --n {' '.join(map(str, args.n))}")
+    buffer = Path(args.out) / "checkpoints" / f"{checkpoint_name(args.env, at, args.seed)}_buffer"
     results = []
     for n_updates in args.n:
-        model = load(args, at, stabilization_freq=0)  # F = 0: the owed phase is the study's, none in the next 5k
-        np.random.seed(args.seed)
+        # F = 0: the checkpoint's owed phase is the one the snapshot made, and none runs in the next 5k
+        model = SPEQ.load(snapshot_path(args, at, n_updates), env=gym.make(args.env), stabilization_freq=0)
+        model.load_replay_buffer(buffer)
+        np.random.seed(args.seed)  # the same online steps and evaluation start states for every N
         th.manual_seed(args.seed)
         started = time.perf_counter()
-        stats = model.stabilize(n_updates)
         model.learn(args.online_steps, reset_num_timesteps=False)
         eval_env = Monitor(gym.make(args.env))
         eval_env.reset(seed=args.seed)
         mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
-        row = {"n": n_updates, "return": float(mean), "std": float(std), "q_bias_after": stats.q_bias_after}
-        row["seconds"] = time.perf_counter() - started
+        row = {"n": n_updates, "return": float(mean), "std": float(std), "seconds": time.perf_counter() - started}
         results.append(row)
         print(f"{args.env} {at}: N = {n_updates}: return {mean:.1f} +- {std:.1f}", flush=True)
     return {"env": args.env, "at": at, "seed": args.seed, "online_steps": args.online_steps, "rows": results}
@@ -230,7 +251,13 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/convergence_study")
     parser.add_argument("--phase", type=int, default=75_000, help="signals: the phase's updates")
     parser.add_argument("--check-freq", type=int, default=1_000, help="signals: updates between two checks")
-    parser.add_argument("--n", type=int, nargs="+", default=[10_000, 25_000, 50_000, 75_000], help="returns: the N")
+    parser.add_argument(
+        "--n",
+        type=int,
+        nargs="+",
+        default=[10_000, 25_000, 50_000, 75_000],
+        help="signals: where to save the critics; returns: the N",
+    )
     parser.add_argument("--online-steps", type=int, default=5_000, help="returns: env steps after the phase")
     parser.add_argument("--episodes", type=int, default=10, help="returns: evaluation episodes")
     parser.add_argument("--tolerances", type=float, nargs="+", default=[0.003, 0.005, 0.01, 0.02], help="report")

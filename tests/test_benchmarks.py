@@ -102,3 +102,23 @@ def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Pa
     expected = (5_000 * speq["t_random"] + 95_000 * speq["t_online"] + 750_000 * speq["t_update"]) / 60_000
     assert abs(speq["minutes_100k"] - expected - speq["compile"] / 60) < 1e-9
     assert rows["droq"]["t_online"] > rows["sac"]["t_online"]  # 20 critic updates a step against 1
+
+
+def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -> None:
+    # the speq preset at scale 0.02 (F = 200, 100 random steps): a checkpoint at 200, before its phase
+    out = ["--env", "Pendulum-v1", "--out", str(tmp_path)]
+    _run("benchmarks/convergence_study.py", "checkpoints", *out, "--at", "200", "--scale", "0.02", "--every", "100")
+    assert (tmp_path / "checkpoints" / "Pendulum-v1__0__200.zip").exists()
+    at = ["--at", "200", "--n", "100", "200"]
+    stdout = _run("benchmarks/convergence_study.py", "signals", *out, *at, "--phase", "200", "--check-freq", "100")
+    assert "Pendulum-v1 200: 200 updates, change " in stdout
+    signals = json.loads((tmp_path / "signals__Pendulum-v1__0__200.json").read_text())
+    assert [row["updates"] for row in signals["rows"]] == [0, 100, 200]
+    assert all(row["change"] > 0 for row in signals["rows"][1:])
+    # the returns start from the critics after 100 and after 200 updates of that one phase
+    stdout = _run("benchmarks/convergence_study.py", "returns", *out, *at, "--online-steps", "50", "--episodes", "1")
+    returns = json.loads((tmp_path / "returns__Pendulum-v1__0__200.json").read_text())
+    assert [row["n"] for row in returns["rows"]] == [100, 200]
+    stdout = _run("benchmarks/convergence_study.py", "report", *out, "--n", "100", "200")
+    assert "| Pendulum-v1 | 200 |" in stdout and "| 0.01 |" in stdout
+    assert (tmp_path / "signals.png").exists() and (tmp_path / "returns.png").exists()
