@@ -510,8 +510,13 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
         for a, b, what in pairs:
             if (a, e) in runs and (b, e) in runs:
                 x, y = (np.array([v["mean_return"] for v in runs[(s, e)]]) for s in (a, b))
-                lo, hi = difference_ci(x, y)
-                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | [{lo:,.1f}, {hi:,.1f}] |")
+                single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
+                if single:  # a bootstrap over one run would hide that side's spread
+                    interval = f"none: one seed of {' and '.join(single)}"
+                else:
+                    lo, hi = difference_ci(x, y)
+                    interval = f"[{lo:,.1f}, {hi:,.1f}]"
+                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | {interval} |")
     if differences:
         lines += [
             "",

@@ -218,6 +218,10 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
         ("sac", "A-v0", 1): [(100_000, 285_000, 150.0, 0)],
         ("droq", "A-v0", 0): [(100_000, 3_895_000, 300.0, 0)],
         ("droq", "A-v0", 1): [(100_000, 3_895_000, 300.0, 0)],
+        # one seed of the control on B: no interval for a difference with it
+        ("speq", "B-v0", 0): [(100_000, 1_785_000, 500.0, 10)],
+        ("speq", "B-v0", 1): [(100_000, 1_785_000, 700.0, 10)],
+        ("speq_no_phases", "B-v0", 0): [(100_000, 285_000, 100.0, 0)],
     }
     write_runs(tmp_path, runs)
     # minutes measured alike: 1 ms a random step, 2 ms an online step (DroQ 8), 1 ms a phase update
@@ -246,6 +250,7 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     # what the phases add over the critics alone, and the critics over SAC: differences of the mean scores
     assert "| A-v0 | phases: speq - speq_no_phases | 100.0 |" in table, table
     assert "| A-v0 | critics: speq_no_phases - sac | 100.0 |" in table, table
+    assert "| B-v0 | phases: speq - speq_no_phases | 500.0 | none: one seed of speq_no_phases |" in table, table
     assert (tmp_path / "figures" / "score_vs_minutes.png").stat().st_size > 10_000
 
 
