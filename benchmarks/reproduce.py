@@ -528,6 +528,47 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
     return lines
 
 
+def aggregate(
+    final: dict[tuple[str, str, int], dict], systems: list[str], envs: list[str], minutes_label: str
+) -> tuple[list[str], dict[str, dict]]:
+    """
+    The aggregate table of ``systems`` over ``envs``: each run's score divided by the best mean over seeds of
+    these systems on its env, the IQM with a bootstrap interval stratified by env; the table and its figures.
+    """
+    best = {
+        e: max(
+            np.mean([v["mean_return"] for k, v in final.items() if k[:2] == (s, e)])
+            for s in systems
+            if (s, e) in {k[:2] for k in final}
+        )
+        for e in envs
+    }
+    lines = [f"| system | gradient steps | {minutes_label} | final score mean +- std | normalised IQM [95% CI] | runs |"]
+    lines += ["|---|---|---|---|---|---|"]
+    summary = {}
+    for s in systems:
+        runs = [v for k, v in final.items() if k[0] == s and k[1] in envs]
+        scores = np.array([v["mean_return"] for v in runs])
+        by_env = [np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e]) for e in envs]
+        by_env = [g for g in by_env if len(g)]
+        lo, hi = bootstrap_ci(by_env, iqm)
+        summary[s] = {
+            "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
+            "minutes": float(np.mean([v["minutes"] for v in runs])),
+            "score_mean": float(scores.mean()),
+            "score_std": sample_std(scores),
+            "iqm": iqm(np.concatenate(by_env)),
+            "iqm_ci": [lo, hi],
+            "runs": len(runs),
+        }
+        m = summary[s]
+        lines.append(
+            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | "
+            f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
+        )
+    return lines, summary
+
+
 def report(out: Path, minutes_path: Path | None = None) -> None:
     import matplotlib
 
@@ -549,15 +590,6 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     envs = sorted({k[1] for k in final})
     scales = sorted({r["scale"] for r in rows})
 
-    # Scores are normalised per env by the best final mean over systems, for the aggregate
-    best = {
-        e: max(
-            np.mean([v["mean_return"] for k, v in final.items() if k[1] == e and k[0] == s])
-            for s in systems
-            if any(k[1] == e and k[0] == s for k in final)
-        )
-        for e in envs
-    }
     # the aggregate compares the systems on the envs where every one of them ran: an env that one system
     # lacks would give the others a normalised 1.0 of their own
     compared = [e for e in envs if all(any(k[:2] == (s, e) for k in final) for s in systems)] or envs
@@ -575,32 +607,13 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
         "within each env (2,000 resamples).",
         "",
     ]
-    lines += [f"| system | gradient steps | {minutes_label} | final score mean +- std | normalised IQM [95% CI] | runs |"]
-    lines += ["|---|---|---|---|---|---|"]
-    summary = {}
-    for s in systems:
-        runs = [v for k, v in final.items() if k[0] == s and k[1] in compared]
-        scores = np.array([v["mean_return"] for v in runs])
-        by_env = [
-            np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e]) for e in compared
-        ]
-        by_env = [g for g in by_env if len(g)]
-        normalised = np.concatenate(by_env)
-        lo, hi = bootstrap_ci(by_env, iqm)
-        summary[s] = {
-            "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
-            "minutes": float(np.mean([v["minutes"] for v in runs])),
-            "score_mean": float(scores.mean()),
-            "score_std": sample_std(scores),
-            "iqm": iqm(normalised),
-            "iqm_ci": [lo, hi],
-            "runs": len(runs),
-        }
-        m = summary[s]
-        lines.append(
-            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | "
-            f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
-        )
+    table, summary = aggregate(final, systems, compared, minutes_label)
+    lines += table
+    everywhere = [s for s in systems if all(any(k[:2] == (s, e) for k in final) for e in envs)]
+    if len(compared) < len(envs) and len(everywhere) >= 2:
+        # the systems that ran every env, compared on all of them (normalised by the best of these systems)
+        lines += ["", f"The systems that ran every env ({', '.join(everywhere)}), over all of them:", ""]
+        lines += aggregate(final, everywhere, envs, minutes_label)[0]
     lines += ["", "Per environment (final score mean +- sample std over seeds; one run: its score):", ""]
     lines += ["| system | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
     for s in systems:

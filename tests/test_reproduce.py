@@ -251,6 +251,14 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     assert "| A-v0 | phases: speq - speq_no_phases | 100.0 |" in table, table
     assert "| A-v0 | critics: speq_no_phases - sac | 100.0 |" in table, table
     assert "| B-v0 | phases: speq - speq_no_phases | 500.0 | none: one seed of speq_no_phases |" in table, table
+    # the aggregate: every system on A only; the two that ran A and B also over both (each normalised by
+    # the best mean on its env: speq's 300 on A, 600 on B)
+    assert "envs: A-v0; left out of the aggregate, not run by every system: B-v0" in table, table
+    everywhere = table.split("The systems that ran every env (speq_no_phases, speq), over all of them:")[1]
+    # speq: 200/300, 400/300, 500/600, 700/600: the middle two are 0.83 and 1.17, their mean 1.00
+    assert re.search(r"\| speq \| 1,785,000 \| [\w.]+ \| [-\d.,+ ]+ \| 1.00 \[[\d.]+, [\d.]+\] \| 4 \|", everywhere), (
+        everywhere
+    )
     assert (tmp_path / "figures" / "score_vs_minutes.png").stat().st_size > 10_000
 
 
