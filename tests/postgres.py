@@ -49,7 +49,10 @@ def postgres_server() -> Iterator[dict[str, str | int]]:
     if os.geteuid() == 0:
         shutil.chown(root, "postgres")
         shutil.chown(root / "pw", "postgres")
-    run = lambda *cmd: subprocess.run(_as_server_user([str(folder / cmd[0]), *cmd[1:]]), check=True, capture_output=True)  # noqa: E731
+
+    def run(*cmd: str) -> None:
+        subprocess.run(_as_server_user([str(folder / cmd[0]), *cmd[1:]]), check=True, capture_output=True)
+
     try:
         run("initdb", "-D", str(data), "-U", USER, "--pwfile", str(root / "pw"), "--auth=scram-sha-256")
         options = f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c max_connections=100 -c fsync=off"
