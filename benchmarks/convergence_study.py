@@ -57,6 +57,8 @@ def make_checkpoints(args: argparse.Namespace) -> None:
         def _on_step(self) -> bool:
             if self.num_timesteps in wanted:
                 save(self.model, folder / checkpoint_name(args.env, self.num_timesteps, args.seed))
+                # after the last one, stop before its step's phase: that phase is the study's to run
+                return self.num_timesteps < wanted[-1]
             elif self.num_timesteps % args.every == 0:  # where an interrupted run resumes
                 save(self.model, folder / f"{args.env}__{args.seed}__latest")
             return True
