@@ -37,6 +37,8 @@ from sb3_speq.zoo.storage import StorageError, open_storage, open_study  # noqa:
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "MPLBACKEND": "Agg", "SB3_SPEQ_HEARTBEAT_INTERVAL": "1"}
 ZOO = str(Path(sys.executable).parent / "rl_zoo3")
+#: an RL Zoo tuning run of SPEQ on Pendulum, 300 env steps a trial
+ZOO_OPTIMIZE = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "-optimize"]
 TINY = ["learning_starts:100", "policy_kwargs:dict(net_arch=[32])"]
 TUNE = [
     sys.executable,
@@ -82,15 +84,7 @@ def finished_trials(output: str) -> list[int]:
 def test_rl_zoo_workers_started_at_once_fill_one_study_then_retrain_its_best(server: dict, tmp_path: Path) -> None:
     url = create_database(server, "zoo")  # fresh: the workers race to create Optuna's tables
     command = [
-        ZOO,
-        "train",
-        "--algo",
-        "speq",
-        "--env",
-        "Pendulum-v1",
-        "-n",
-        "300",
-        "-optimize",
+        *ZOO_OPTIMIZE,
         "--n-trials",
         "2",
         "--n-evaluations",
@@ -255,15 +249,7 @@ def test_a_bad_storage_is_a_clear_error_and_creates_nothing(server: dict, case: 
     )
     assert result.returncode != 0 and re.search(message, result.stderr), result.stderr[-2000:]
     zoo = [
-        ZOO,
-        "train",
-        "--algo",
-        "speq",
-        "--env",
-        "Pendulum-v1",
-        "-n",
-        "300",
-        "-optimize",
+        *ZOO_OPTIMIZE,
         "--n-trials",
         "1",
         "--storage",
