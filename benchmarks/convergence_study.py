@@ -19,7 +19,8 @@ have converged"), on checkpoints of SPEQ runs taken just before a phase:
 
 Each command writes a JSON file per checkpoint into ``--out`` and skips what is there. The signals:
 the relative change of the critics' values on a fixed probe batch of the buffer between two checks
-(the rule's, ``sb3_speq.speq.early_stopping.ConvergenceCheck``), the Q-bias against the Monte-Carlo
+(the rule's, ``sb3_speq.speq.early_stopping.ConvergenceCheck``) and against the values ``--lags``
+checks earlier (a drift that the critics' update-to-update jitter hides), the Q-bias against the Monte-Carlo
 return (``sb3_speq.common.diagnostics.q_bias``) and the windowed training loss (the mean loss of each
 block of ``--check-freq`` updates).
 """
@@ -104,6 +105,14 @@ def probe_values(model: Any, probe: tuple[Any, Any]) -> Any:
         return th.stack(critic(*probe)).mean(dim=0)
 
 
+def relative_change(history: list[Any], lag: int) -> float:
+    """``mean |Q_k - Q_(k-lag)| / mean |Q_k|`` over the probe batch, for the last of ``history``'s checks (NaN: too few)."""
+    if len(history) <= lag:
+        return float("nan")
+    values, earlier = history[-1], history[-1 - lag]
+    return float((values - earlier).abs().mean() / values.abs().mean().clamp_min(1e-8))
+
+
 def snapshot_path(args: argparse.Namespace, at: int, n_updates: int) -> Path:
     """The model after ``n_updates`` updates of the phase at checkpoint ``at`` (its buffer is the checkpoint's)."""
     return Path(args.out) / "snapshots" / f"{checkpoint_name(args.env, at, args.seed)}__n{n_updates}"
@@ -131,17 +140,17 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
     pos = rng.integers(0, buffer.pos if not buffer.full else buffer.buffer_size, size=PROBE_SIZE)
     data = transitions(buffer, pos, np.zeros_like(pos))
     probe = (obs_as_tensor(data["obs"], model.device), th.as_tensor(data["actions"], device=model.device).float())
-    rows: list[dict[str, float]] = []
-    previous = probe_values(model, probe)
-    bias = q_bias(model)
-    rows.append({"updates": 0, "change": float("nan"), "q_bias": bias["bias"], "loss": float("nan"), "seconds": 0.0})
+    history = [probe_values(model, probe)]  # the probe values at every check, for the lagged changes
+    nan = float("nan")
+    lagged = {f"change_lag{lag}": nan for lag in args.lags}
+    rows = [{"updates": 0, "change": nan, **lagged, "q_bias": q_bias(model)["bias"], "loss": nan, "seconds": 0.0}]
     started = time.perf_counter()
     for done in range(args.check_freq, args.phase + 1, args.check_freq):
         stats = model.stabilize(args.check_freq)  # one phase in pieces: the same updates, the same Adam state
-        values = probe_values(model, probe)
-        change = float((values - previous).abs().mean() / values.abs().mean().clamp_min(1e-8))
-        previous = values
-        row = {"updates": done, "change": change, "q_bias": stats.q_bias_after, "loss": stats.critic_loss_end}
+        history.append(probe_values(model, probe))
+        change = relative_change(history, 1)
+        lagged = {f"change_lag{lag}": relative_change(history, lag) for lag in args.lags}
+        row = {"updates": done, "change": change, **lagged, "q_bias": stats.q_bias_after, "loss": stats.critic_loss_end}
         rows.append({**row, "seconds": stats.seconds})
         if done in args.n:
             snapshot_path(args, at, done).parent.mkdir(parents=True, exist_ok=True)
@@ -151,13 +160,15 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
     return {"env": args.env, "at": at, "seed": args.seed, "check_freq": args.check_freq, "rows": rows, "seconds": seconds}
 
 
-def stop_point(rows: list[dict[str, float]], tolerance: float, patience: int, check_freq: int, min_steps: int) -> int | None:
-    """Where the convergence rule stops on a recorded curve (``None``: it runs all N), as ConvergenceCheck decides."""
+def stop_point(
+    rows: list[dict[str, float]], tolerance: float, patience: int, min_steps: int, key: str = "change"
+) -> int | None:
+    """Where the convergence rule on signal ``key`` stops (``None``: it runs all N), as ConvergenceCheck decides."""
     under_since = None
     last = 0
     for row in rows[1:]:
         step = int(row["updates"])
-        under_since = (last if under_since is None else under_since) if row["change"] < tolerance else None
+        under_since = (last if under_since is None else under_since) if row[key] < tolerance else None
         last = step
         if under_since is not None and step >= min_steps and step - under_since >= patience and step < rows[-1]["updates"]:
             return step
@@ -209,20 +220,26 @@ def report(args: argparse.Namespace) -> None:
         data = json.loads(path.read_text())
         rows = data["rows"]
         print(f"\n{data['env']} at {data['at']} env steps: the rule's stop (updates; - = all {rows[-1]['updates']})")
-        print("| tolerance | patience 2k | patience 5k | patience 10k |\n|---|---|---|---|")
-        for tolerance in args.tolerances:
-            stops = [stop_point(rows, tolerance, p, data["check_freq"], args.min_steps) for p in (2_000, 5_000, 10_000)]
-            print(f"| {tolerance:g} | " + " | ".join("-" if s is None else f"{s:,}" for s in stops) + " |")
+        print("| signal | tolerance | patience 2k | patience 5k | patience 10k |\n|---|---|---|---|---|")
+        for key in change_keys(rows):
+            for tolerance in args.tolerances:
+                stops = [stop_point(rows, tolerance, p, args.min_steps, key) for p in (2_000, 5_000, 10_000)]
+                cells = " | ".join("-" if s is None else f"{s:,}" for s in stops)
+                print(f"| {change_label(key, data['check_freq'])} | {tolerance:g} | {cells} |")
     if signal_files:
         fig, axes = plt.subplots(3, len(signal_files), figsize=(4 * len(signal_files), 8), squeeze=False)
         for col, path in enumerate(signal_files):
             data = json.loads(path.read_text())
             updates = [r["updates"] for r in data["rows"]]
-            for row, key in enumerate(("change", "q_bias", "loss")):
+            for key in change_keys(data["rows"]):
+                label = change_label(key, data["check_freq"])
+                axes[0][col].plot(updates, [r[key] for r in data["rows"]], label=label)
+            axes[0][col].set_ylabel("relative change of the probe values")
+            axes[0][col].set_yscale("log")
+            axes[0][col].legend(fontsize=7)
+            for row, key in ((1, "q_bias"), (2, "loss")):
                 axes[row][col].plot(updates, [r[key] for r in data["rows"]])
                 axes[row][col].set_ylabel(key)
-                if key == "change":
-                    axes[row][col].set_yscale("log")
             axes[0][col].set_title(f"{data['env']} at {data['at']:,}")
             axes[2][col].set_xlabel("updates into the phase")
         fig.tight_layout()
@@ -244,6 +261,17 @@ def report(args: argparse.Namespace) -> None:
         fig.savefig(out / "returns.png", dpi=100)
 
 
+def change_keys(rows: list[dict[str, float]]) -> list[str]:
+    """The change signals a signals file recorded: against the last check, then each lag."""
+    return [key for key in rows[0] if key.startswith("change")]
+
+
+def change_label(key: str, check_freq: int) -> str:
+    """``change_lag10`` with checks every 1,000 updates: ``change over 10,000``."""
+    lag = int(key.removeprefix("change_lag")) if key != "change" else 1
+    return f"change over {lag * check_freq:,}"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("command", choices=["checkpoints", "signals", "returns", "report"])
@@ -253,6 +281,9 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/convergence_study")
     parser.add_argument("--phase", type=int, default=75_000, help="signals: the phase's updates")
     parser.add_argument("--check-freq", type=int, default=1_000, help="signals: updates between two checks")
+    parser.add_argument(
+        "--lags", type=int, nargs="+", default=[5, 10, 20], help="signals: also the change against this many checks back"
+    )
     parser.add_argument(
         "--n",
         type=int,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -110,15 +111,20 @@ def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -
     _run("benchmarks/convergence_study.py", "checkpoints", *out, "--at", "200", "--scale", "0.02", "--every", "100")
     assert (tmp_path / "checkpoints" / "Pendulum-v1__0__200.zip").exists()
     at = ["--at", "200", "--n", "100", "200"]
-    stdout = _run("benchmarks/convergence_study.py", "signals", *out, *at, "--phase", "200", "--check-freq", "100")
-    assert "Pendulum-v1 200: 200 updates, change " in stdout
+    phase = ["--phase", "300", "--check-freq", "100", "--lags", "2"]
+    stdout = _run("benchmarks/convergence_study.py", "signals", *out, *at, *phase)
+    assert "Pendulum-v1 200: 300 updates, change " in stdout
     signals = json.loads((tmp_path / "signals__Pendulum-v1__0__200.json").read_text())
-    assert [row["updates"] for row in signals["rows"]] == [0, 100, 200]
+    assert [row["updates"] for row in signals["rows"]] == [0, 100, 200, 300]
     assert all(row["change"] > 0 for row in signals["rows"][1:])
+    # the change against two checks back: none until there are two checks behind
+    lagged = [row["change_lag2"] for row in signals["rows"]]
+    assert math.isnan(lagged[0]) and math.isnan(lagged[1]) and all(value > 0 for value in lagged[2:])
     # the returns start from the critics after 100 and after 200 updates of that one phase
     stdout = _run("benchmarks/convergence_study.py", "returns", *out, *at, "--online-steps", "50", "--episodes", "1")
     returns = json.loads((tmp_path / "returns__Pendulum-v1__0__200.json").read_text())
     assert [row["n"] for row in returns["rows"]] == [100, 200]
     stdout = _run("benchmarks/convergence_study.py", "report", *out, "--n", "100", "200")
-    assert "| Pendulum-v1 | 200 |" in stdout and "| 0.01 |" in stdout
+    assert "| Pendulum-v1 | 200 |" in stdout
+    assert "| change over 100 | 0.01 |" in stdout and "| change over 200 | 0.01 |" in stdout
     assert (tmp_path / "signals.png").exists() and (tmp_path / "returns.png").exists()
