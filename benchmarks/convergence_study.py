@@ -12,7 +12,8 @@ have converged"), on checkpoints of SPEQ runs taken just before a phase:
     python benchmarks/convergence_study.py signals --env Hopper-v5 --at 20000 --n 10000 25000 50000 75000 --out ...
 
     # for one checkpoint: from the critics after each N updates of that phase, 5,000 online env
-    # steps and an evaluation of 10 episodes (a phase of N is the first N updates of a phase of 75k)
+    # steps and an evaluation of 10 episodes, three times with seeds 0, 1, 2 (--repeats; a phase of
+    # N is the first N updates of a phase of 75k)
     python benchmarks/convergence_study.py returns --env Hopper-v5 --at 20000 --n 10000 25000 50000 75000 --out ...
 
     python benchmarks/convergence_study.py report --out ...   # tables and figures
@@ -176,9 +177,11 @@ def stop_point(
 
 
 def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
-    """For each N: the critics after N updates (``signals``' snapshot), 5,000 online env steps, 10 evaluation episodes."""
+    """
+    For each N: from the critics after N updates (``signals``' snapshot), ``--repeats`` continuations of
+    5,000 online env steps and an evaluation of 10 episodes each, seeded ``--seed + repeat``.
+    """
     import gymnasium as gym
-    import torch as th
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
@@ -190,19 +193,23 @@ def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
     buffer = Path(args.out) / "checkpoints" / f"{checkpoint_name(args.env, at, args.seed)}_buffer"
     results = []
     for n_updates in args.n:
-        # F = 0: the checkpoint's owed phase is the one the snapshot made, and none runs in the next 5k
-        model = SPEQ.load(snapshot_path(args, at, n_updates), env=gym.make(args.env), stabilization_freq=0)
-        model.load_replay_buffer(buffer)
-        np.random.seed(args.seed)  # the same online steps and evaluation start states for every N
-        th.manual_seed(args.seed)
         started = time.perf_counter()
-        model.learn(args.online_steps, reset_num_timesteps=False)
-        eval_env = Monitor(gym.make(args.env))
-        eval_env.reset(seed=args.seed)
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
-        row = {"n": n_updates, "return": float(mean), "std": float(std), "seconds": time.perf_counter() - started}
-        results.append(row)
-        print(f"{args.env} {at}: N = {n_updates}: return {mean:.1f} +- {std:.1f}", flush=True)
+        scores = []
+        for repeat in range(args.repeats):
+            # F = 0: the checkpoint's owed phase is the one the snapshot made, and none runs in the next 5k
+            model = SPEQ.load(snapshot_path(args, at, n_updates), env=gym.make(args.env), stabilization_freq=0)
+            model.load_replay_buffer(buffer)
+            seed = args.seed + repeat  # per repeat, the same online steps and evaluation starts for every N
+            model.set_random_seed(seed)
+            model.learn(args.online_steps, reset_num_timesteps=False)
+            eval_env = Monitor(gym.make(args.env))
+            eval_env.reset(seed=seed)
+            mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
+            scores.append(float(mean))
+            print(f"{args.env} {at}: N = {n_updates}, repeat {repeat}: return {mean:.1f}", flush=True)
+        std = float(np.std(scores, ddof=1)) if len(scores) > 1 else float("nan")
+        seconds = time.perf_counter() - started
+        results.append({"n": n_updates, "return": float(np.mean(scores)), "std": std, "returns": scores, "seconds": seconds})
     return {"env": args.env, "at": at, "seed": args.seed, "online_steps": args.online_steps, "rows": results}
 
 
@@ -251,14 +258,22 @@ def report(args: argparse.Namespace) -> None:
         for path in return_files:
             data = json.loads(path.read_text())
             by_n = {r["n"]: r for r in data["rows"]}
-            ax.plot(list(by_n), [r["return"] for r in by_n.values()], marker="o", label=f"{data['env']} {data['at']:,}")
-            cells = [f"{by_n[n]['return']:.0f} +- {by_n[n]['std']:.0f}" if n in by_n else "" for n in args.n]
+            label = f"{data['env']} {data['at']:,}"
+            stds = [r["std"] for r in by_n.values()]
+            ax.errorbar(list(by_n), [r["return"] for r in by_n.values()], yerr=stds, marker="o", capsize=3, label=label)
+            cells = [return_cell(by_n[n]) if n in by_n else "" for n in args.n]
             print(f"| {data['env']} | {data['at']:,} | " + " | ".join(cells) + " |")
         ax.set_xlabel("N (updates of the phase)")
         ax.set_ylabel(f"return after {json.loads(return_files[0].read_text())['online_steps']:,} more env steps")
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "returns.png", dpi=100)
+
+
+def return_cell(row: dict[str, Any]) -> str:
+    """``mean +- std (each repeat's return)``: the std over the repeats, ddof = 1."""
+    each = ", ".join(f"{value:.0f}" for value in row["returns"])
+    return f"{row['return']:.0f} ({each})" if len(row["returns"]) == 1 else f"{row['return']:.0f} +- {row['std']:.0f} ({each})"
 
 
 def change_keys(rows: list[dict[str, float]]) -> list[str]:
@@ -293,6 +308,7 @@ def main() -> None:
     )
     parser.add_argument("--online-steps", type=int, default=5_000, help="returns: env steps after the phase")
     parser.add_argument("--episodes", type=int, default=10, help="returns: evaluation episodes")
+    parser.add_argument("--repeats", type=int, default=3, help="returns: continuations per N, seeds --seed, --seed + 1, ...")
     parser.add_argument("--tolerances", type=float, nargs="+", default=[0.003, 0.005, 0.01, 0.02], help="report")
     parser.add_argument("--min-steps", type=int, default=0, help="report: the rule's warm-up")
     parser.add_argument("--scale", type=float, default=1.0, help="checkpoints: shrinks random steps, F and N (tests)")

@@ -8,6 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -121,9 +124,14 @@ def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -
     lagged = [row["change_lag2"] for row in signals["rows"]]
     assert math.isnan(lagged[0]) and math.isnan(lagged[1]) and all(value > 0 for value in lagged[2:])
     # the returns start from the critics after 100 and after 200 updates of that one phase
-    stdout = _run("benchmarks/convergence_study.py", "returns", *out, *at, "--online-steps", "50", "--episodes", "1")
+    short = ["--online-steps", "50", "--episodes", "1", "--repeats", "2"]
+    stdout = _run("benchmarks/convergence_study.py", "returns", *out, *at, *short)
     returns = json.loads((tmp_path / "returns__Pendulum-v1__0__200.json").read_text())
     assert [row["n"] for row in returns["rows"]] == [100, 200]
+    # two seeded continuations per N: their mean and sample std
+    for row in returns["rows"]:
+        assert len(row["returns"]) == 2 and row["return"] == pytest.approx(np.mean(row["returns"]))
+        assert row["std"] == pytest.approx(np.std(row["returns"], ddof=1))
     stdout = _run("benchmarks/convergence_study.py", "report", *out, "--n", "100", "200")
     assert "| Pendulum-v1 | 200 |" in stdout
     assert "| change over 100 | 0.01 |" in stdout and "| change over 200 | 0.01 |" in stdout
