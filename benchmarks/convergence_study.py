@@ -259,7 +259,7 @@ def report(args: argparse.Namespace) -> None:
             data = json.loads(path.read_text())
             by_n = {r["n"]: r for r in data["rows"]}
             label = f"{data['env']} {data['at']:,}"
-            stds = [r["std"] for r in by_n.values()]
+            stds = [r["std"] if "returns" in r else 0.0 for r in by_n.values()]
             ax.errorbar(list(by_n), [r["return"] for r in by_n.values()], yerr=stds, marker="o", capsize=3, label=label)
             cells = [return_cell(by_n[n]) if n in by_n else "" for n in args.n]
             print(f"| {data['env']} | {data['at']:,} | " + " | ".join(cells) + " |")
@@ -272,8 +272,9 @@ def report(args: argparse.Namespace) -> None:
 
 def return_cell(row: dict[str, Any]) -> str:
     """``mean +- std (each repeat's return)``: the std over the repeats, ddof = 1."""
-    each = ", ".join(f"{value:.0f}" for value in row["returns"])
-    return f"{row['return']:.0f} ({each})" if len(row["returns"]) == 1 else f"{row['return']:.0f} +- {row['std']:.0f} ({each})"
+    scores = row.get("returns", [row["return"]])  # files written before --repeats: one continuation
+    each = ", ".join(f"{value:.0f}" for value in scores)
+    return f"{row['return']:.0f} ({each})" if len(scores) == 1 else f"{row['return']:.0f} +- {row['std']:.0f} ({each})"
 
 
 def change_keys(rows: list[dict[str, float]]) -> list[str]:
