@@ -104,3 +104,22 @@ def test_no_hidden_layer_critic() -> None:
     model.learn(220)
     assert model.n_stabilization_phases == 2
     assert len(model.critic.weights) == 1  # no hidden layer
+
+
+def test_a_critic_activation_other_than_relu_gives_the_reference_phase() -> None:
+    """The fast path's loss is written for ReLU: a Tanh critic's phase computes what the reference phase does."""
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0, "activation_fn": th.nn.Tanh})
+    assert fast_phase.fast_path_unsupported(model) == "activation_fn=Tanh (the fast path is written for ReLU)"
+    restore = same_start(model)
+    results = []
+    for impl in ("reference", "fast"):
+        restore()
+        model.stabilization_impl = impl
+        np.random.seed(5)
+        th.manual_seed(5)
+        stats = model.stabilize(100)
+        results.append((stats.critic_loss_end, snapshot(model.critic)))
+    (reference_loss, reference), (fast_loss, fast) = results
+    assert fast_loss == pytest.approx(reference_loss, rel=1e-4)
+    for a, b in zip(reference, fast):
+        th.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)

@@ -46,6 +46,9 @@ def fast_path_unsupported(model: SPEQ) -> str | None:
     for name, critic in (("critic", model.critic), ("critic_target", model.critic_target)):
         if any(True for _ in critic.features_extractor.parameters()):
             return f"a {name} features extractor with trainable parameters"
+    activation = model.policy.critic.activation
+    if type(activation) is not th.nn.ReLU:  # phase_loss's ensemble_forward applies its default, ReLU
+        return f"activation_fn={type(activation).__name__} (the fast path is written for ReLU)"
     if model.stabilization_updates != "critic":
         return f"stabilization_updates={model.stabilization_updates!r}"
     return None
