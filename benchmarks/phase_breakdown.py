@@ -54,6 +54,7 @@ def main() -> None:
     model.policy.set_training_mode(True)
     model.critic_target.set_training_mode(model.policy.target_dropout)
     fast = FastStabilization(model, compile=not args.eager)
+    loss_of = fast.loss  # the pieces of RowCriticLoss.__call__, one by one
     seconds = dict.fromkeys(PIECES, 0.0)
     clock = time.perf_counter
 
@@ -63,15 +64,15 @@ def main() -> None:
             indices = fast.sample_indices()
             t.append(clock())
             rows = fast.table.index_select(0, indices)
-            noise = th.randn(fast.batch_size, fast.action_dim)
-            subset = target_subset(fast.critic.n_critics, fast.n_target, fast.device)
+            noise = th.randn(fast.batch_size, fast.widths[1])
+            subset = target_subset(loss_of.critic.n_critics, loss_of.n_target, fast.device)
             t.append(clock())
-            masks = fast.critic.dropout_masks(fast.batch_size, sampler=fast.sampler)
-            target_masks = fast.critic_target.dropout_masks(fast.batch_size, sampler=fast.target_sampler)
+            masks = loss_of.critic.dropout_masks(fast.batch_size, sampler=loss_of.sampler)
+            target_masks = loss_of.critic_target.dropout_masks(fast.batch_size, sampler=loss_of.target_sampler)
             t.append(clock())
-            loss = fast.loss_fn(
-                fast.params,
-                fast.target_params,
+            loss = loss_of.loss_fn(
+                loss_of.params,
+                loss_of.target_params,
                 rows,
                 noise,
                 masks,
@@ -79,7 +80,7 @@ def main() -> None:
                 fast.ent_coef,
                 subset,
                 fast.widths,
-                fast.n_layers,
+                loss_of.n_layers,
             )
             t.append(clock())
             loss.item()
@@ -91,7 +92,7 @@ def main() -> None:
             fast.optimizer.step()
             t.append(clock())
             with th.no_grad():  # critic_step's target update
-                for target, param in zip(fast.target_params, fast.params):
+                for target, param in zip(loss_of.target_params, loss_of.params):
                     target.lerp_(param, fast.tau)
             t.append(clock())
             if record:

@@ -1,6 +1,7 @@
 """
 The fast path of a stabilization phase: the replay buffer frozen into one device tensor, the critic loss
-as one pure function (:func:`phase_loss`) and its compilation (docs/performance.md).
+as one pure function (:func:`phase_loss`) and its compilation (docs/performance.md). The compiled online
+critic update (``online_compile``) runs the same function on each sampled batch.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ if TYPE_CHECKING:
 _CHUNK = 65_536
 #: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
 COMPILE_MIN_UPDATES = 10_000
+#: ``online_compile="auto"`` compiles the online critic loss from this many critic updates per rollout (on CPU)
+ONLINE_COMPILE_MIN_UPDATES = 10
 Params = Sequence[th.Tensor]
 #: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
 _COMPILED: dict[str, Callable[..., th.Tensor]] = {}
@@ -41,6 +44,13 @@ def fast_path_unsupported(model: SPEQ) -> str | None:
         return f"replay buffer class {type(buffer).__name__}"
     if buffer.optimize_memory_usage:  # type: ignore[union-attr]
         return "optimize_memory_usage=True"
+    if model.stabilization_updates != "critic":
+        return f"stabilization_updates={model.stabilization_updates!r}"
+    return row_loss_unsupported(model)
+
+
+def row_loss_unsupported(model: SPEQ) -> str | None:
+    """Why :func:`phase_loss` cannot compute this model's critic loss (``None``: it can), in a phase or online."""
     if model.use_sde:
         return "use_sde=True"
     for name, critic in (("critic", model.critic), ("critic_target", model.critic_target)):
@@ -49,8 +59,6 @@ def fast_path_unsupported(model: SPEQ) -> str | None:
     activation = model.policy.critic.activation
     if type(activation) is not th.nn.ReLU:  # phase_loss's ensemble_forward applies its default, ReLU
         return f"activation_fn={type(activation).__name__} (the fast path is written for ReLU)"
-    if model.stabilization_updates != "critic":
-        return f"stabilization_updates={model.stabilization_updates!r}"
     return None
 
 
@@ -98,66 +106,117 @@ def compiled_phase_loss(device: th.device) -> Callable[..., th.Tensor] | None:
     return None if _COMPILE_FAILED else _COMPILED[device.type]
 
 
+@th.no_grad()
+def transition_rows(
+    model: SPEQ,
+    obs: th.Tensor | dict[str, th.Tensor],
+    next_obs: th.Tensor | dict[str, th.Tensor],
+    actions: th.Tensor,
+    rewards: th.Tensor,
+    discounts: th.Tensor,
+) -> tuple[th.Tensor, tuple[int, ...]]:
+    """
+    The rows :func:`phase_loss` reads, ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]``, of
+    transitions on the model's device (``phi`` the critic's parameter-free features, ``mu, sigma`` the actor's
+    Gaussian as it is now, ``c = -sum(log sigma) - A/2 log(2 pi)``), and the widths of those columns.
+    """
+    critic, critic_target = model.policy.critic, model.policy.critic_target
+    features = critic.extract_features(obs, critic.features_extractor)
+    next_features = critic_target.extract_features(next_obs, critic_target.features_extractor)
+    mean, log_std, _ = model.actor.get_action_dist_params(next_obs)
+    log_density_const = -log_std.sum(dim=1, keepdim=True) - 0.5 * mean.shape[1] * math.log(2 * math.pi)
+    n = len(discounts)
+    stored = [actions.reshape(n, -1), rewards.reshape(n, 1), discounts.reshape(n, 1)]
+    row = [features, *stored, next_features, mean, log_std.exp(), log_density_const]
+    return th.cat([part.float() for part in row], dim=1), tuple(part.shape[1] for part in row)
+
+
+class RowCriticLoss:
+    """
+    :func:`phase_loss` for ``model``'s critics on rows of :func:`transition_rows`, with its own noise and dropout
+    masks, compiled if ``compile`` (eager, with a warning, if that fails): the loss of the fast phase and of the
+    compiled online update.
+    """
+
+    def __init__(self, model: SPEQ, compile: bool = False):
+        self.critic: DropoutEnsembleCritic = model.policy.critic
+        self.critic_target: DropoutEnsembleCritic = model.policy.critic_target
+        self.n_target = model.n_target_critics
+        self.params: list[th.Tensor] = list(self.critic.parameters())
+        self.target_params: list[th.Tensor] = list(self.critic_target.parameters())
+        self.n_layers = len(self.critic.weights)
+        # masks are consumed by one update before the next is drawn, so their buffers can be reused
+        self.sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.target_sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.loss_fn: Callable[..., th.Tensor] = (compiled_phase_loss(model.device) if compile else None) or phase_loss
+        #: whether the loss runs compiled (False after a failed compilation)
+        self.compiled = self.loss_fn is not phase_loss
+
+    def __call__(self, rows: th.Tensor, widths: tuple[int, ...], ent_coef: th.Tensor) -> th.Tensor:
+        """The critic loss on ``rows`` (``(batch, sum(widths))``) with entropy coefficient ``ent_coef``."""
+        batch = rows.shape[0]
+        noise = th.randn(batch, widths[1], device=rows.device)
+        subset = target_subset(self.critic.n_critics, self.n_target, rows.device)
+        masks = self.critic.dropout_masks(batch, sampler=self.sampler)
+        target_masks = self.critic_target.dropout_masks(batch, sampler=self.target_sampler)
+        args = (self.params, self.target_params, rows, noise, masks, target_masks, ent_coef, subset)
+        try:
+            return self.loss_fn(*args, widths, self.n_layers)
+        except Exception as error:
+            if not self.compiled:
+                raise
+            # compiling needs a working C++ toolchain; never fail a run over it
+            _COMPILE_FAILED.append(repr(error))
+            warnings.warn(f"SPEQ: torch.compile of the phase update failed ({error!r}); using the eager update")
+            self.loss_fn = phase_loss
+            self.compiled = False
+            return phase_loss(*args, widths, self.n_layers)
+
+
 class FastStabilization:
     """
-    The fast path for ``model``'s phase: the buffer frozen into one device tensor whose rows hold
-    ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]`` (``phi`` the critic's
-    parameter-free features, ``mu, sigma`` the frozen actor's Gaussian, ``c = -sum(log sigma) - A/2 log(2 pi)``:
-    exact in distribution, since the actor cannot change during a phase), one gather per mini-batch,
-    the loss :func:`phase_loss` compiled if ``compile`` (eager, with a warning, if that fails).
+    The fast path for ``model``'s phase: the buffer frozen into one device tensor of :func:`transition_rows`
+    (exact in distribution, since the actor cannot change during a phase), one gather per mini-batch, the loss
+    a :class:`RowCriticLoss`.
     """
 
     def __init__(self, model: SPEQ, compile: bool = False):
         reason = fast_path_unsupported(model)
         if reason is not None:
             raise ValueError(f"the fast stabilization path does not support {reason}")
-        self.critic: DropoutEnsembleCritic = model.policy.critic
-        self.critic_target: DropoutEnsembleCritic = model.policy.critic_target
+        self.loss = RowCriticLoss(model, compile)
         self.optimizer = model.critic.optimizer
         self.device = model.device
         self.batch_size = model.batch_size
         self.tau = model.tau
-        self.n_target = model.n_target_critics
         self.ent_coef = model.current_ent_coef()
-        self.params: list[th.Tensor] = list(self.critic.parameters())
-        self.target_params: list[th.Tensor] = list(self.critic_target.parameters())
-        self.n_layers = len(self.critic.weights)
         buffer = model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
         self.n_envs = buffer.n_envs
         self.upper_bound = buffer.buffer_size if buffer.full else buffer.pos
         self.table, self.widths = self._freeze(model, buffer)
-        self.action_dim = self.widths[1]
-        # masks are consumed by one update before the next is drawn, so their buffers can be reused
-        self.sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
-        self.target_sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
-        self.loss_fn: Callable[..., th.Tensor] = (compiled_phase_loss(self.device) if compile else None) or phase_loss
-        #: whether the loss runs compiled (False after a failed compilation)
-        self.compiled = self.loss_fn is not phase_loss
         self._positions: dict[int, th.Tensor] = {}
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the loss runs compiled (False after a failed compilation)."""
+        return self.loss.compiled
 
     @th.no_grad()
     def _freeze(self, model: SPEQ, buffer: ReplayBuffer | DictReplayBuffer) -> tuple[th.Tensor, tuple[int, ...]]:
         pos = np.repeat(np.arange(self.upper_bound), self.n_envs)
         env = np.tile(np.arange(self.n_envs), self.upper_bound)
-        columns = []
+        chunks = []
         for start in range(0, len(pos), _CHUNK):
             part = slice(start, start + _CHUNK)
             data = transitions(buffer, pos[part], env[part], model._vec_normalize_env)
             obs = obs_as_tensor(data["obs"], self.device)
             next_obs = obs_as_tensor(data["next_obs"], self.device)
-            features = self.critic.extract_features(obs, self.critic.features_extractor)
-            next_features = self.critic_target.extract_features(next_obs, self.critic_target.features_extractor)
-            mean, log_std, _ = model.actor.get_action_dist_params(next_obs)
-            log_density_const = -log_std.sum(dim=1, keepdim=True) - 0.5 * mean.shape[1] * math.log(2 * math.pi)
-            discounts = model.gamma * (1.0 - data["dones"]).reshape(-1, 1)
-            stored = [th.as_tensor(c, device=self.device).float() for c in (data["actions"], data["rewards"], discounts)]
-            stored[0] = stored[0].reshape(len(discounts), -1)
-            row = [features.float(), *stored, next_features.float(), mean, log_std.exp(), log_density_const]
-            columns.append(th.cat(row, dim=1))
-        action_dim = mean.shape[1]
-        widths = (features.shape[1], action_dim, 1, 1, next_features.shape[1], action_dim, action_dim, 1)
-        return th.cat(columns), widths
+            actions, rewards = (th.as_tensor(data[key], device=self.device) for key in ("actions", "rewards"))
+            discounts = model.gamma * (1.0 - th.as_tensor(data["dones"], device=self.device))
+            rows, widths = transition_rows(model, obs, next_obs, actions, rewards, discounts)
+            chunks.append(rows)
+        return th.cat(chunks), widths
 
     def sample_indices(self, positions: np.ndarray | None = None) -> th.Tensor:
         """
@@ -182,22 +241,6 @@ class FastStabilization:
 
     def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
         """One critic update on the frozen buffer's rows ``indices`` (:func:`~sb3_speq.speq.phase.reference_update`'s)."""
-        rows = self.table.index_select(0, indices)
-        noise = th.randn(self.batch_size, self.action_dim, device=self.device)
-        subset = target_subset(self.critic.n_critics, self.n_target, self.device)
-        masks = self.critic.dropout_masks(self.batch_size, sampler=self.sampler)
-        target_masks = self.critic_target.dropout_masks(self.batch_size, sampler=self.target_sampler)
-        args = (self.params, self.target_params, rows, noise, masks, target_masks, self.ent_coef, subset)
-        try:
-            loss = self.loss_fn(*args, self.widths, self.n_layers)
-        except Exception as error:
-            if not self.compiled:
-                raise
-            # compiling needs a working C++ toolchain; never fail a run over it
-            _COMPILE_FAILED.append(repr(error))
-            warnings.warn(f"SPEQ: torch.compile of the phase update failed ({error!r}); using the eager update")
-            self.loss_fn = phase_loss
-            self.compiled = False
-            loss = phase_loss(*args, self.widths, self.n_layers)
-        critic_step(loss, self.optimizer, self.params, self.target_params, self.tau, check_finite)
+        loss = self.loss(self.table.index_select(0, indices), self.widths, self.ent_coef)
+        critic_step(loss, self.optimizer, self.loss.params, self.loss.target_params, self.tau, check_finite)
         return loss.detach()
