@@ -12,14 +12,16 @@ N = 75,000 phases are), then a second phase with the compiled update warm. What 
 - ``t_random``: ms per random env step (env step and buffer write);
 - ``t_online``: ms per online env step (env step, buffer write and the UTD online updates), the median
   of ``--chunks`` equal chunks' means;
-- ``t_update``: ms per phase update, from the warm phase; ``compile``: the first phase's extra seconds.
+- ``t_update``: ms per phase update, from the warm phase; ``compile``: the first phase's extra seconds,
+  or, where the online critic loss runs compiled (``online_compile``: DroQ), the first online step's.
 
 The minutes of a run of T env steps with the paper's schedule (5,000 random steps, F = 10,000,
 N = 75,000, so P(100k) = 10 and P(300k) = 30 phases) are then
 
     minutes(T) = (5,000 t_random + (T - 5,000) t_online + P(T) N t_update) / 60,000 + compile / 60
 
-(``compile`` once per process: only SPEQ). Evaluations are not counted, for any system.
+(``compile`` once per process: SPEQ's phases, DroQ's online loss). Evaluations are not counted, for any
+system.
 """
 
 from __future__ import annotations
@@ -93,10 +95,14 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     t_online = float(np.median([c.mean() for c in np.array_split(online, args.chunks)]))
     row: dict[str, Any] = {"system": system, "env": env_id, "t_random": 1e3 * t_random, "t_online": 1e3 * t_online}
     row.update(t_update=0.0, compile=0.0, horizon_seconds=total)
+    online_compiled = getattr(model, "_row_loss", None) is not None and model._row_loss.compiled
+    if online_compiled:  # compiled in the first online update (SPEQ's UTD 1 stays eager: its phases compile)
+        row.update(compile=max(float(online[0]) - t_online, 0.0))
     if system == "speq":
         (first,) = phases.seconds
         warm = model.stabilize(args.phase_updates)["seconds"]
         row.update(t_update=1e3 * warm / args.phase_updates, compile=max(first - warm, 0.0))
+    row["online_compiled"] = online_compiled
     row["minutes_100k"], row["minutes_300k"] = minutes(row, 100_000), minutes(row, 300_000)
     row["gradient_steps_per_online_step"] = model.gradient_steps
     return row

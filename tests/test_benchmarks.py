@@ -106,6 +106,11 @@ def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Pa
     expected = (5_000 * speq["t_random"] + 95_000 * speq["t_online"] + 750_000 * speq["t_update"]) / 60_000
     assert abs(speq["minutes_100k"] - expected - speq["compile"] / 60) < 1e-9
     assert rows["droq"]["t_online"] > rows["sac"]["t_online"]  # 20 critic updates a step against 1
+    # DroQ's online loss runs compiled ("auto" at UTD 20), its compilation counted once; SPEQ's UTD 1 is eager
+    droq = rows["droq"]
+    assert droq["online_compiled"] and not speq["online_compiled"] and droq["compile"] > 0
+    expected = (5_000 * droq["t_random"] + 95_000 * droq["t_online"]) / 60_000 + droq["compile"] / 60
+    assert abs(droq["minutes_100k"] - expected) < 1e-9
 
 
 def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -> None:

@@ -20,6 +20,7 @@ from tests.conftest import tiny_kwargs
         ({"policy_kwargs": {"dropout_rate": 1.0}}, r"policy_kwargs\['dropout_rate'\] must be a number in \[0, 1\), got 1.0"),
         ({"policy_kwargs": {"dropout_rate": -0.1}}, r"policy_kwargs\['dropout_rate'\] must be a number in \[0, 1\), got -0.1"),
         ({"stabilization_impl": "turbo"}, r"stabilization_impl must be one of \('fast', 'reference'\), got 'turbo'"),
+        ({"online_compile": "yes"}, r"online_compile must be one of \(True, False, 'auto'\), got 'yes'"),
         ({"actor_q_reduction": "max"}, r"actor_q_reduction must be one of \('mean', 'min'\), got 'max'"),
         ({"policy_delay": 0}, r"policy_delay must be an integer >= 1, got 0"),
         (

@@ -123,3 +123,36 @@ def test_a_critic_activation_other_than_relu_gives_the_reference_phase() -> None
     assert fast_loss == pytest.approx(reference_loss, rel=1e-4)
     for a, b in zip(reference, fast):
         th.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_compiled_online_update_computes_what_the_eager_one_does() -> None:
+    """online_compile: the same critic updates (dropout 0: the same random draws), to float tolerance."""
+    model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0})
+    restore = same_start(model)
+    results = []
+    for compiled in (False, True):
+        restore()
+        model.online_compile = compiled
+        np.random.seed(4)
+        th.manual_seed(4)
+        model.train(gradient_steps=20, batch_size=model.batch_size)
+        results.append(snapshot(model.critic) + snapshot(model.critic_target) + snapshot(model.actor))
+    assert model._row_loss is not None and model._row_loss.compiled
+    for a, b in zip(*results):
+        th.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
+
+
+def test_online_compile_auto_compiles_many_updates_per_step_only() -> None:
+    """ "auto": DroQ-like UTD compiles the online loss, SPEQ's UTD 1 keeps SB3's eager loss (and its streams)."""
+    droq = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(gradient_steps=10, policy_delay=10, stabilization_freq=0))
+    droq.learn(80)
+    assert droq._row_loss is not None and droq._row_loss.compiled
+    speq = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    speq.learn(80)
+    assert speq._row_loss is None
+    # asked for where the row loss cannot run: eager, with a warning that says why
+    kwargs = tiny_kwargs(online_compile=True, policy_kwargs={"net_arch": [8], "activation_fn": th.nn.Tanh})
+    tanh = SPEQ("MlpPolicy", "Pendulum-v1", **kwargs)
+    with pytest.warns(UserWarning, match=r"online_compile=True, but the online critic loss runs eager \(activation_fn=Tanh"):
+        tanh.learn(60)
+    assert tanh._row_loss is None

@@ -23,6 +23,7 @@ INTEGERS = {
 CHOICES: dict[str, tuple[Any, ...]] = {
     "stabilization_impl": ("fast", "reference"),
     "stabilization_compile": (True, False, "auto"),
+    "online_compile": (True, False, "auto"),
     "stabilization_updates": ("critic", "critic_actor", "actor"),
     "actor_q_reduction": ("mean", "min"),
     "exploration": ("sample", "mean"),

@@ -23,6 +23,7 @@ from sb3_speq.speq import losses
 from sb3_speq.speq.callbacks import StabilizationCallback, find_callbacks
 from sb3_speq.speq.checks import check_number, check_settings, init_arguments
 from sb3_speq.speq.early_stopping import EarlyStopping
+from sb3_speq.speq.fast_phase import ONLINE_COMPILE_MIN_UPDATES, RowCriticLoss, row_loss_unsupported, transition_rows
 from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_step, target_subset, td_target
 from sb3_speq.speq.phase import Phase, PhaseStats
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
@@ -87,6 +88,8 @@ class SPEQ(SAC):
     :param stabilization_impl: ``"fast"`` (a frozen buffer) or ``"reference"`` (SB3's sampler): the same update
     :param stabilization_compile: ``torch.compile`` the phase's loss: ``True``, ``False``, ``"auto"`` (CPU, N >= 10,000)
     :param stabilization_updates: ``"critic"`` (the paper), or the ablations ``"critic_actor"`` and ``"actor"``
+    :param online_compile: run the online critic loss as the phase's compiled loss: ``True``, ``False``,
+        ``"auto"`` (CPU, at least 10 critic updates per rollout: DroQ, RedQ, SMR); the same update in distribution
     :param policy_delay: update the actor and alpha once every ``policy_delay`` online critic updates
     :param sample_reuse: SMR's M: each sampled online batch is used for this many updates
     :param actor_q_reduction: the actor loss's reduction over critics: ``"mean"`` (the authors') or ``"min"`` (SB3)
@@ -112,6 +115,8 @@ class SPEQ(SAC):
     #: when the phases run; saved with the model
     phase_schedule: PhaseSchedule
     _warned_fallback: bool
+    #: the compiled online critic loss (``online_compile``), made on first use
+    _row_loss: RowCriticLoss | None
     #: the StabilizationCallbacks of the current learn(), told about each phase
     _phase_listeners: list[StabilizationCallback]
 
@@ -143,6 +148,7 @@ class SPEQ(SAC):
         stabilization_impl: str = "fast",
         stabilization_compile: bool | str = "auto",
         stabilization_updates: str = "critic",
+        online_compile: bool | str = "auto",
         policy_delay: int = 1,
         sample_reuse: int = 1,
         actor_q_reduction: str = "mean",
@@ -165,6 +171,7 @@ class SPEQ(SAC):
         self.stabilization_impl = stabilization_impl
         self.stabilization_compile = stabilization_compile
         self.stabilization_updates = stabilization_updates
+        self.online_compile = online_compile
         self.policy_delay = policy_delay
         self.sample_reuse = sample_reuse
         self.actor_q_reduction = actor_q_reduction
@@ -253,6 +260,7 @@ class SPEQ(SAC):
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
         self._update_learning_rate([optimizer for optimizer in optimizers if optimizer is not None])
         logs: dict[str, list[float]] = {"ent_coef": [], "critic_loss": [], "actor_loss": [], "ent_coef_loss": []}
+        row_loss = self._online_row_loss(gradient_steps)
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             polyak = gradient_step % self.target_update_interval == 0
@@ -261,7 +269,7 @@ class SPEQ(SAC):
                 if self.use_sde:
                     self.actor.reset_noise()
                 logs["ent_coef"].append(self.current_ent_coef().item())
-                loss = self._critic_loss(replay_data)
+                loss = self._critic_loss(replay_data, row_loss)
                 try:
                     value = critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
                 except NonFiniteLoss as error:
@@ -280,9 +288,31 @@ class SPEQ(SAC):
                 self.logger.record(f"train/{key}", np.mean(values))
         self._record_counters()
 
-    def _critic_loss(self, replay_data: ReplayBufferSamples) -> th.Tensor:
-        """SAC's critic loss on a batch (SPEQ's critics, RedQ's target subset), online and in the reference phase."""
+    def _online_row_loss(self, gradient_steps: int) -> RowCriticLoss | None:
+        """The compiled online critic loss if ``online_compile`` asks for it (made once), else ``None``."""
+        wanted = self.online_compile
+        if wanted == "auto":
+            wanted = self.device.type == "cpu" and gradient_steps * self.sample_reuse >= ONLINE_COMPILE_MIN_UPDATES
+        reason = row_loss_unsupported(self) if wanted else None
+        if not wanted or reason is not None:
+            if reason is not None and self.online_compile is True:
+                warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
+            return None
+        if self._row_loss is None:
+            self._row_loss = RowCriticLoss(self, compile=True)
+        return self._row_loss
+
+    def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
+        """
+        SAC's critic loss on a batch (SPEQ's critics, RedQ's target subset), online and in the reference phase;
+        with ``row_loss``, the same loss as the fast phase computes it (compiled).
+        """
         discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
+        if row_loss is not None:
+            discount = (1 - replay_data.dones) * discounts
+            batch = (replay_data.observations, replay_data.next_observations, replay_data.actions, replay_data.rewards)
+            rows, widths = transition_rows(self, *batch, discount)
+            return row_loss(rows, widths, self.current_ent_coef())
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
             next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
@@ -437,6 +467,7 @@ class SPEQ(SAC):
         self._phase_listeners: list[StabilizationCallback] = []
         self._phase_progress_bar = False
         self._warned_fallback = False
+        self._row_loss = None
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
             # SB3's Adam for log(alpha), as one fused kernel (same update rule)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
@@ -460,7 +491,7 @@ class SPEQ(SAC):
 
     def _excluded_save_params(self) -> list[str]:
         # rebuilt from the policy and the callbacks of each learn(), never saved
-        excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar"]
+        excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar", "_row_loss"]
         return [*super()._excluded_save_params(), *excluded]
 
 
