@@ -322,3 +322,43 @@ def test_the_convergence_rule_runs_all_n_when_the_critics_keep_moving() -> None:
 def test_the_tolerance_is_checked() -> None:
     with pytest.raises(ValueError, match=r"early_stopping.tolerance must be a number > 0, got 0"):
         early_stopping.EarlyStopping(patience=10, metric="converged", tolerance=0)
+
+
+def test_the_lag_is_checked() -> None:
+    with pytest.raises(ValueError, match=r"early_stopping.lag must be a multiple of check_freq \(100\), got 150"):
+        early_stopping.EarlyStopping(patience=10, metric="converged", check_freq=100, lag=150)
+    with pytest.raises(ValueError, match=r"early_stopping.lag must be an integer >= 1, got 0"):
+        early_stopping.EarlyStopping(patience=10, metric="converged", lag=0)
+
+
+def test_the_lagged_change_is_against_the_values_lag_updates_earlier() -> None:
+    model = converged(tolerance=0.01, patience=100, check_freq=100, lag=200)
+    settings = model.early_stopping
+    assert settings is not None and settings.lag == 200
+    check = early_stopping.ConvergenceCheck(model, settings, 1_000)
+
+    def probe_values() -> th.Tensor:
+        model.critic.set_training_mode(False)
+        with th.no_grad():
+            return th.stack(model.critic(check._obs, check._actions)).mean(dim=0)
+
+    values = []
+    for step in (0, 100, 200, 300):
+        values.append(probe_values())
+        check.check(step)
+        with th.no_grad():  # move the critics as a phase would
+            for param in model.critic.parameters():
+                param.add_(0.01 * th.randn_like(param))
+    # no change before there are 200 updates behind, then each against the values two checks back
+    assert [step for step, _ in check.curve] == [200, 300]
+    for (_, change), now, earlier in zip(check.curve, values[2:], values[:2]):
+        expected = float((now - earlier).abs().mean() / now.abs().mean())
+        assert change == pytest.approx(expected, rel=1e-5)
+
+
+def test_a_lag_delays_the_first_stop_to_the_first_lagged_change() -> None:
+    # every change is under a tolerance of 1.0: without a lag the rule stops at its first check (100)
+    model = converged(tolerance=1.0, patience=1, check_freq=100, lag=500)
+    stats = model.stabilize(5_000)
+    assert stats.updates == 500 and stats.validation is not None and stats.validation.stopped_early
+    assert stats.validation.checks == 1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass, field, fields
 from typing import TYPE_CHECKING, Any
 
@@ -53,6 +54,9 @@ class EarlyStopping:
     :param restore_best: (td, policy) restore the critics and targets of the best check when a phase ends
     :param tolerance: (converged) the relative change of the probe batch's values between two checks,
         ``mean |Q_k - Q_(k-1)| / mean |Q_k|``, under which the critics count as converged
+    :param lag: (converged) measure the change against the values this many updates earlier (a multiple of
+        ``check_freq``; ``None``: the last check's). A longer lag sees the critics' drift, which grows with
+        it, above their update-to-update jitter, which does not (docs/adaptive.md)
     """
 
     patience: int
@@ -63,6 +67,7 @@ class EarlyStopping:
     val_fraction: float = 0.05
     restore_best: bool = True
     tolerance: float = 0.01
+    lag: int | None = None
 
     def __post_init__(self) -> None:
         check_number("early_stopping.patience", self.patience, 1, integer=True)
@@ -73,6 +78,10 @@ class EarlyStopping:
         check_choice("early_stopping.metric", self.metric, METRICS)
         check_choice("early_stopping.restore_best", self.restore_best, (True, False))
         check_number("early_stopping.tolerance", self.tolerance, 0, open_low=True)
+        if self.lag is not None:
+            check_number("early_stopping.lag", self.lag, 1, integer=True)
+            if self.lag % self.check_freq:
+                raise ValueError(f"early_stopping.lag must be a multiple of check_freq ({self.check_freq}), got {self.lag}")
 
     @classmethod
     def parse(cls, value: EarlyStopping | dict[str, Any] | None) -> EarlyStopping | None:
@@ -268,7 +277,8 @@ class ConvergenceCheck:
     """
     One phase's convergence rule (``metric="converged"``): every ``check_freq`` updates, the mean absolute
     change of the critics' values (dropout off, mean over critics) on a fixed probe batch of the buffer since
-    the last check, relative to their mean magnitude. The phase trains on the whole buffer.
+    the last check (or over ``lag`` updates), relative to their mean magnitude. The phase trains on the whole
+    buffer.
 
     :param model: the SPEQ model at the start of the phase
     :param settings: the early-stopping settings
@@ -291,7 +301,9 @@ class ConvergenceCheck:
         data = transitions(buffer, pos, env, model._vec_normalize_env)
         self._obs = obs_as_tensor(data["obs"], model.device)
         self._actions = th.as_tensor(data["actions"], device=model.device).float().reshape(len(pos), -1)
-        self._values: th.Tensor | None = None
+        # the values at the last lag / check_freq + 1 checks: the oldest is what the change is measured against
+        lag = settings.lag or settings.check_freq
+        self._history: deque[th.Tensor] = deque(maxlen=lag // settings.check_freq + 1)
         self.curve: list[tuple[int, float]] = []
         self._under_since: int | None = None
         self._last_step = 0
@@ -310,15 +322,16 @@ class ConvergenceCheck:
         finally:
             critic.set_training_mode(was_training)
         s = self.settings
-        if self._values is not None:
-            change = float((values - self._values).abs().mean() / values.abs().mean().clamp_min(1e-8))
+        self._history.append(values)
+        if len(self._history) == self._history.maxlen:
+            earlier = self._history[0]
+            change = float((values - earlier).abs().mean() / values.abs().mean().clamp_min(1e-8))
             if not math.isfinite(change):
                 raise NonFiniteLoss(change, "the critics' change on the probe batch", f"after {step} updates")
             self.curve.append((step, change))
             # the first update from which every check has stayed under the tolerance
             under = change < s.tolerance
             self._under_since = (self._last_step if self._under_since is None else self._under_since) if under else None
-        self._values = values
         self._last_step = step
         self.seconds += time.perf_counter() - start
         if self._under_since is None or step < s.min_steps or step >= self.n_updates:
