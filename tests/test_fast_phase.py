@@ -142,11 +142,11 @@ def test_compiled_online_update_computes_what_the_eager_one_does() -> None:
         th.testing.assert_close(a, b, rtol=1e-3, atol=1e-4)
 
 
-def test_online_compile_auto_compiles_many_updates_per_step_only() -> None:
-    """ "auto": DroQ-like UTD compiles the online loss, SPEQ's UTD 1 keeps SB3's eager loss (and its streams)."""
-    droq = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(gradient_steps=10, policy_delay=10, stabilization_freq=0))
-    droq.learn(80)
-    assert droq._row_loss is not None and droq._row_loss.compiled
+def test_online_compile_auto_compiles_above_utd_1_only() -> None:
+    """ "auto": any UTD above 1 compiles the online loss, SPEQ's UTD 1 keeps SB3's eager loss (and its streams)."""
+    utd2 = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(gradient_steps=2, policy_delay=2, stabilization_freq=0))
+    utd2.learn(80)
+    assert utd2._row_loss is not None and utd2._row_loss.compiled
     speq = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
     speq.learn(80)
     assert speq._row_loss is None

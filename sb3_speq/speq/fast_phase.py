@@ -29,8 +29,9 @@ if TYPE_CHECKING:
 _CHUNK = 65_536
 #: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
 COMPILE_MIN_UPDATES = 10_000
-#: ``online_compile="auto"`` compiles the online critic loss from this many critic updates per rollout (on CPU)
-ONLINE_COMPILE_MIN_UPDATES = 10
+#: ``online_compile="auto"`` compiles the online critic loss from this many critic updates per rollout (on CPU):
+#: any UTD above SPEQ's 1, whose eager online update (and its random streams) stays SB3's
+ONLINE_COMPILE_MIN_UPDATES = 2
 Params = Sequence[th.Tensor]
 #: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
 _COMPILED: dict[str, Callable[..., th.Tensor]] = {}

@@ -89,7 +89,7 @@ class SPEQ(SAC):
     :param stabilization_compile: ``torch.compile`` the phase's loss: ``True``, ``False``, ``"auto"`` (CPU, N >= 10,000)
     :param stabilization_updates: ``"critic"`` (the paper), or the ablations ``"critic_actor"`` and ``"actor"``
     :param online_compile: run the online critic loss as the phase's compiled loss: ``True``, ``False``,
-        ``"auto"`` (CPU, at least 10 critic updates per rollout: DroQ, RedQ, SMR); the same update in distribution
+        ``"auto"`` (CPU, more than one critic update per rollout: DroQ, RedQ, SMR); the same update in distribution
     :param policy_delay: update the actor and alpha once every ``policy_delay`` online critic updates
     :param sample_reuse: SMR's M: each sampled online batch is used for this many updates
     :param actor_q_reduction: the actor loss's reduction over critics: ``"mean"`` (the authors') or ``"min"`` (SB3)
