@@ -114,6 +114,11 @@ def relative_change(history: list[Any], lag: int) -> float:
     return float((values - earlier).abs().mean() / values.abs().mean().clamp_min(1e-8))
 
 
+def partial_path(args: argparse.Namespace, at: int) -> Path:
+    """Where ``returns`` keeps the rows of the N it has finished (removed once the whole file is written)."""
+    return Path(args.out) / f"returns__{checkpoint_name(args.env, at, args.seed)}.partial.json"
+
+
 def snapshot_path(args: argparse.Namespace, at: int, n_updates: int) -> Path:
     """The model after ``n_updates`` updates of the phase at checkpoint ``at`` (its buffer is the checkpoint's)."""
     return Path(args.out) / "snapshots" / f"{checkpoint_name(args.env, at, args.seed)}__n{n_updates}"
@@ -191,8 +196,14 @@ def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
     if missing:
         raise SystemExit(f"no snapshot after {missing} updates at {at}: run signals with --n {' '.join(map(str, args.n))}")
     buffer = Path(args.out) / "checkpoints" / f"{checkpoint_name(args.env, at, args.seed)}_buffer"
-    results = []
+    # each N's row is kept as it finishes, so an interrupted run resumes at the next N
+    partial = partial_path(args, at)
+    kept = json.loads(partial.read_text()) if partial.exists() else []
+    results = [row for row in kept if row["n"] in args.n and len(row["returns"]) == args.repeats]
     for n_updates in args.n:
+        if any(row["n"] == n_updates for row in results):
+            print(f"{args.env} {at}: N = {n_updates} is in {partial}: skipped", flush=True)
+            continue
         started = time.perf_counter()
         scores = []
         for repeat in range(args.repeats):
@@ -210,6 +221,8 @@ def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
         std = float(np.std(scores, ddof=1)) if len(scores) > 1 else float("nan")
         seconds = time.perf_counter() - started
         results.append({"n": n_updates, "return": float(np.mean(scores)), "std": std, "returns": scores, "seconds": seconds})
+        partial.write_text(json.dumps(results, indent=1))
+    results.sort(key=lambda row: args.n.index(row["n"]))
     return {"env": args.env, "at": at, "seed": args.seed, "online_steps": args.online_steps, "rows": results}
 
 
@@ -222,7 +235,7 @@ def report(args: argparse.Namespace) -> None:
 
     out = Path(args.out)
     signal_files = sorted(out.glob("signals__*.json"))
-    return_files = sorted(out.glob("returns__*.json"))
+    return_files = sorted(path for path in out.glob("returns__*.json") if not path.name.endswith(".partial.json"))
     for path in signal_files:
         data = json.loads(path.read_text())
         rows = data["rows"]
@@ -331,6 +344,7 @@ def main() -> None:
                 continue
             result = signals(args, at) if args.command == "signals" else returns(args, at)
             path.write_text(json.dumps(result, indent=1))
+            partial_path(args, at).unlink(missing_ok=True)
             print(f"wrote {path}")
 
 

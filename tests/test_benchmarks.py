@@ -137,6 +137,16 @@ def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -
     for row in returns["rows"]:
         assert len(row["returns"]) == 2 and row["return"] == pytest.approx(np.mean(row["returns"]))
         assert row["std"] == pytest.approx(np.std(row["returns"], ddof=1))
+    # interrupted after N = 100: a rerun keeps that N's row and runs only N = 200
+    (tmp_path / "returns__Pendulum-v1__0__200.json").unlink()
+    kept = {**returns["rows"][0], "return": -1.0, "returns": [-1.0, -1.0]}
+    (tmp_path / "returns__Pendulum-v1__0__200.partial.json").write_text(json.dumps([kept]))
+    stdout = _run("benchmarks/convergence_study.py", "returns", *out, *at, *short)
+    assert "N = 100 is in" in stdout and "N = 200, repeat 1" in stdout and "N = 100, repeat" not in stdout
+    again = json.loads((tmp_path / "returns__Pendulum-v1__0__200.json").read_text())
+    assert [row["n"] for row in again["rows"]] == [100, 200] and again["rows"][0]["return"] == -1.0
+    assert again["rows"][1]["returns"] == returns["rows"][1]["returns"]  # seeded: the same continuation
+    assert not (tmp_path / "returns__Pendulum-v1__0__200.partial.json").exists()
     stdout = _run("benchmarks/convergence_study.py", "report", *out, "--n", "100", "200")
     assert "| Pendulum-v1 | 200 |" in stdout
     assert "| change over 100 | 0.01 |" in stdout and "| change over 200 | 0.01 |" in stdout
