@@ -293,13 +293,14 @@ class SPEQ(SAC):
         wanted = self.online_compile
         if wanted == "auto":
             wanted = self.device.type == "cpu" and gradient_steps * self.sample_reuse >= ONLINE_COMPILE_MIN_UPDATES
-        reason = row_loss_unsupported(self) if wanted else None
-        if not wanted or reason is not None:
-            if reason is not None and self.online_compile is True:
+        if not wanted or self._row_loss is not None:
+            return self._row_loss if wanted else None
+        reason = row_loss_unsupported(self)
+        if reason is not None:
+            if self.online_compile is True:
                 warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
             return None
-        if self._row_loss is None:
-            self._row_loss = RowCriticLoss(self, compile=True)
+        self._row_loss = RowCriticLoss(self, compile=True)
         return self._row_loss
 
     def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
