@@ -464,10 +464,44 @@ def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
     random_steps = max(int(5_000 * row["scale"]), 1)
     online = max(row["env_steps"] - random_steps, 0)
     ms = min(row["env_steps"], random_steps) * t["t_random"] + online * t["t_online"]
-    # a phase's critic updates: what the run made beyond its online updates (2 critics + the actor per step)
-    phase_updates = max(row["gradient_steps"] - 3 * online, 0) / 2 if t["t_update"] > 0 else 0
-    ms += phase_updates * t["t_update"]
-    return ms / 60_000 + (t["compile"] / 60 if phase_updates else 0.0)
+    updates = phase_updates(row) if t["t_update"] > 0 else 0
+    ms += updates * t["t_update"]
+    return ms / 60_000 + (t["compile"] / 60 if updates else 0.0)
+
+
+def phase_updates(row: dict) -> float:
+    """A run's phase updates to a row: its gradient steps beyond the online ones (2 critics + the actor per
+    online step at UTD 1), over the 2 critics a phase update trains."""
+    online = max(row["env_steps"] - max(int(5_000 * row["scale"]), 1), 0)
+    return max(row["gradient_steps"] - 3 * online, 0) / 2
+
+
+def phase_variant_table(final: dict[tuple[str, str, int], dict]) -> list[str]:
+    """
+    Per env where more than one system made phases (SPEQ's fixed N, a tagged N, a stop rule): per seed the
+    phase updates, gradient steps, minutes and score, and their mean +- sample std.
+    """
+    lines: list[str] = []
+    for env in sorted({k[1] for k in final}):
+        runs = {k: v for k, v in final.items() if k[1] == env and phase_updates(v) > 0}
+        systems = sorted({k[0] for k in runs}, key=lambda s: (s.split("+")[0] not in ORDER, s))
+        if len(systems) < 2:
+            continue
+        lines += ["", f"{env}: the systems with phases, per seed (score rule as above):", ""]
+        lines += ["| system | seed | phase updates | gradient steps | minutes | score |", "|---|---|---|---|---|---|"]
+        for s in systems:
+            group = [runs[k] for k in sorted(k for k in runs if k[0] == s)]
+            for v in group:
+                lines.append(
+                    f"| {s} | {v['seed']} | {phase_updates(v):,.0f} | {v['gradient_steps']:,.0f} | "
+                    f"{v['minutes']:,.1f} | {v['mean_return']:.1f} |"
+                )
+            cells = [[phase_updates(v) for v in group], [v["gradient_steps"] for v in group]]
+            lines.append(
+                f"| {s} | mean of {len(group)} | {mean_std(cells[0], 0)} | {mean_std(cells[1], 0)} | "
+                f"{mean_std([v['minutes'] for v in group])} | {mean_std([v['mean_return'] for v in group])} |"
+            )
+    return lines
 
 
 def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | None) -> list[str]:
@@ -661,6 +695,7 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
             grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
             lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
     lines += phase_table(out)
+    lines += phase_variant_table(final)
     lines += sawtooth_table(main_rows, out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -262,6 +262,27 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     assert (tmp_path / "figures" / "score_vs_minutes.png").stat().st_size > 10_000
 
 
+def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
+    # fixed N = 75,000 (10 phases) against a tagged N = 25,000; SAC makes no phases and stays out of the table
+    online = 3 * 95_000
+    runs = {
+        ("speq", "A-v0", 0): [(100_000, online + 2 * 750_000, 200.0, 10)],
+        ("speq", "A-v0", 1): [(100_000, online + 2 * 750_000, 400.0, 10)],
+        ("speq+n25k", "A-v0", 0): [(100_000, online + 2 * 250_000, 300.0, 10)],
+        ("speq+n25k", "A-v0", 1): [(100_000, online + 2 * 250_000, 100.0, 10)],
+        ("sac", "A-v0", 0): [(100_000, online, 50.0, 0)],
+    }
+    write_runs(tmp_path, runs)
+    table = harness("report", "--out", str(tmp_path)).stdout
+    variants = table.split("A-v0: the systems with phases, per seed")[1]
+    assert "| speq | 1 | 750,000 | 1,785,000 | 1.0 | 400.0 |" in variants, variants
+    assert "| speq+n25k | 0 | 250,000 | 785,000 | 1.0 | 300.0 |" in variants, variants
+    # the mean +- sample std over the seeds: 200 and 400 give 300 +- 141.4
+    assert "| speq | mean of 2 | 750,000 +- 0 | 1,785,000 +- 0 | 1.0 +- 0.0 | 300.0 +- 141.4 |" in variants, variants
+    assert "| speq+n25k | mean of 2 | 250,000 +- 0 | 785,000 +- 0 | 1.0 +- 0.0 | 200.0 +- 141.4 |" in variants, variants
+    assert "| sac |" not in variants.split("\n\n")[1], variants
+
+
 def test_the_iqm_bootstrap_resamples_seeds_within_each_env() -> None:
     import importlib.util
 
