@@ -240,10 +240,11 @@ def report(args: argparse.Namespace) -> None:
         data = json.loads(path.read_text())
         rows = data["rows"]
         print(f"\n{data['env']} at {data['at']} env steps: the rule's stop (updates; - = all {rows[-1]['updates']})")
-        print("| signal | tolerance | patience 2k | patience 5k | patience 10k |\n|---|---|---|---|---|")
+        print("| signal | tolerance | " + " | ".join(f"patience {p:,}" for p in args.patiences) + " |")
+        print("|---|---|" + "---|" * len(args.patiences))
         for key in change_keys(rows):
             for tolerance in args.tolerances:
-                stops = [stop_point(rows, tolerance, p, args.min_steps, key) for p in (2_000, 5_000, 10_000)]
+                stops = [stop_point(rows, tolerance, p, args.min_steps, key) for p in args.patiences]
                 cells = " | ".join("-" if s is None else f"{s:,}" for s in stops)
                 print(f"| {change_label(key, data['check_freq'])} | {tolerance:g} | {cells} |")
     if signal_files:
@@ -281,6 +282,47 @@ def report(args: argparse.Namespace) -> None:
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "returns.png", dpi=100)
+    choice(args, signal_files, return_files)
+
+
+def plateau(rows: list[dict[str, Any]]) -> int:
+    """The N where the return stops improving: the smallest N whose mean is within one sample std of the best
+    N's mean (the best N itself where its std is unknown)."""
+    best = max(rows, key=lambda r: r["return"])
+    margin = best["std"] if np.isfinite(best.get("std", float("nan"))) else 0.0
+    return min(r["n"] for r in rows if r["return"] >= best["return"] - margin)
+
+
+def choice(args: argparse.Namespace, signal_files: list[Path], return_files: list[Path]) -> None:
+    """
+    The rule's settings the study supports: of every (signal, tolerance, patience), those that stop at or after
+    the return's plateau at every checkpoint with both signals and returns, by their mean stop (a phase the rule
+    does not stop runs all of its updates).
+    """
+    studied = []
+    for path in signal_files:
+        twin = path.with_name(path.name.replace("signals__", "returns__", 1))
+        if twin in return_files:
+            studied.append((json.loads(path.read_text()), plateau(json.loads(twin.read_text())["rows"])))
+    if not studied:
+        return
+    names = ", ".join(f"{data['env']} {data['at']:,} (plateau {n:,})" for data, n in studied)
+    print(f"\nSettings that stop at or after the return's plateau at every checkpoint: {names}")
+    print("(plateau: the smallest N whose mean return is within one sample std of the best N's; by mean stop)")
+    print("| signal | tolerance | patience | " + " | ".join(f"{d['env']} {d['at']:,}" for d, _ in studied) + " | mean |")
+    print("|---|---|---|" + "---|" * (len(studied) + 1))
+    candidates = []
+    for key in change_keys(studied[0][0]["rows"]):
+        for tolerance in args.tolerances:
+            for patience in args.patiences:
+                stops = [stop_point(d["rows"], tolerance, patience, args.min_steps, key) for d, _ in studied]
+                updates = [d["rows"][-1]["updates"] if s is None else s for (d, _), s in zip(studied, stops)]
+                if all(u >= n for u, (_, n) in zip(updates, studied)):
+                    candidates.append((float(np.mean(updates)), key, tolerance, patience, updates))
+    for mean, key, tolerance, patience, updates in sorted(candidates)[: args.top]:
+        label = change_label(key, studied[0][0]["check_freq"])
+        cells = " | ".join(f"{u:,}" for u in updates)
+        print(f"| {label} | {tolerance:g} | {patience:,} | {cells} | {mean:,.0f} |")
 
 
 def return_cell(row: dict[str, Any]) -> str:
@@ -324,7 +366,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10, help="returns: evaluation episodes")
     parser.add_argument("--repeats", type=int, default=3, help="returns: continuations per N, seeds --seed, --seed + 1, ...")
     parser.add_argument("--tolerances", type=float, nargs="+", default=[0.003, 0.005, 0.01, 0.02], help="report")
+    parser.add_argument("--patiences", type=int, nargs="+", default=[2_000, 5_000, 10_000], help="report")
     parser.add_argument("--min-steps", type=int, default=0, help="report: the rule's warm-up")
+    parser.add_argument("--top", type=int, default=10, help="report: the settings listed, fewest updates first")
     parser.add_argument("--scale", type=float, default=1.0, help="checkpoints: shrinks random steps, F and N (tests)")
     parser.add_argument("--every", type=int, default=5_000, help="checkpoints: env steps between two resumable saves")
     parser.add_argument("--threads", type=int, default=1)

@@ -151,3 +151,26 @@ def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -
     assert "| Pendulum-v1 | 200 |" in stdout
     assert "| change over 100 | 0.01 |" in stdout and "| change over 200 | 0.01 |" in stdout
     assert (tmp_path / "signals.png").exists() and (tmp_path / "returns.png").exists()
+
+
+def test_the_study_lists_the_settings_that_stop_after_the_returns_plateau(tmp_path: Path) -> None:
+    nan = float("nan")
+    changes = [nan, 0.05, 0.03, 0.008, 0.004, 0.004]
+    rows = [{"updates": 100 * i, "change": c, "q_bias": 0.0, "loss": 1.0, "seconds": 1.0} for i, c in enumerate(changes)]
+    signals = {"env": "A-v0", "at": 50, "seed": 0, "check_freq": 100, "rows": rows, "seconds": 5.0}
+    # the best N is 300 (21 +- 2): N = 200's 20 is within one std of it, N = 100's 10 is not: the plateau is 200
+    returns = [(100, 10.0, 1.0), (200, 20.0, 2.0), (300, 21.0, 2.0), (500, 20.5, 1.0)]
+    results = [{"n": n, "return": r, "std": std, "returns": [r - std, r + std]} for n, r, std in returns]
+    (tmp_path / "signals__A-v0__0__50.json").write_text(json.dumps(signals))
+    returns_file = {"env": "A-v0", "at": 50, "seed": 0, "online_steps": 10, "rows": results}
+    (tmp_path / "returns__A-v0__0__50.json").write_text(json.dumps(returns_file))
+    args = ["--out", str(tmp_path), "--n", "100", "200", "300", "500", "--patiences", "100"]
+    stdout = _run("benchmarks/convergence_study.py", "report", *args, "--tolerances", "0.003", "0.01", "0.04", "0.06")
+    chosen = stdout.split("at every checkpoint: A-v0 50 (plateau 200)")[1].splitlines()[4:]
+    # 4%: under it from 100 updates on, stops at 200; 1% at 300; 0.3% never (all 500); 6% stops at 100, too early
+    assert chosen[:3] == [
+        "| change over 100 | 0.04 | 100 | 200 | 200 |",
+        "| change over 100 | 0.01 | 100 | 300 | 300 |",
+        "| change over 100 | 0.003 | 100 | 500 | 500 |",
+    ], stdout
+    assert "| 0.06 |" not in "\n".join(chosen), stdout
