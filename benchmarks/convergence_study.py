@@ -323,6 +323,9 @@ def choice(args: argparse.Namespace, signal_files: list[Path], return_files: lis
         label = change_label(key, studied[0][0]["check_freq"])
         cells = " | ".join(f"{u:,}" for u in updates)
         print(f"| {label} | {tolerance:g} | {patience:,} | {cells} | {mean:,.0f} |")
+    # the control a rule must beat: the fixed N that reaches every checkpoint's plateau
+    fixed = max(n for _, n in studied)
+    print(f"| fixed N (no rule) | | | {' | '.join(f'{fixed:,}' for _ in studied)} | {fixed:,} |")
 
 
 def return_cell(row: dict[str, Any]) -> str:

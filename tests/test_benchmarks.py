@@ -174,3 +174,5 @@ def test_the_study_lists_the_settings_that_stop_after_the_returns_plateau(tmp_pa
         "| change over 100 | 0.003 | 100 | 500 | 500 |",
     ], stdout
     assert "| 0.06 |" not in "\n".join(chosen), stdout
+    # the control: the fixed N that reaches the plateau (200 updates here, fewer than any rule that qualifies)
+    assert "| fixed N (no rule) | | | 200 | 200 |" in stdout, stdout
