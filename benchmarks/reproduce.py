@@ -458,7 +458,11 @@ def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
     formula with the run's own scale; phase updates from its gradient steps); nan without a timing for its system
     and env.
     """
-    t = timing.get((row["system"].split("+")[0], row["env"]))
+    system = row["system"].split("+")[0]
+    t = timing.get((system, row["env"]))
+    if t is None and system.startswith("speq") and phase_updates(row) > 0:
+        # SPEQ's phase variants (a stop rule) are timed as SPEQ: the same online steps, per phase update
+        t = timing.get(("speq", row["env"]))
     if t is None:
         return float("nan")
     random_steps = max(int(5_000 * row["scale"]), 1)

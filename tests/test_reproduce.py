@@ -271,15 +271,22 @@ def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
         ("speq+n25k", "A-v0", 0): [(100_000, online + 2 * 250_000, 300.0, 10)],
         ("speq+n25k", "A-v0", 1): [(100_000, online + 2 * 250_000, 100.0, 10)],
         ("sac", "A-v0", 0): [(100_000, online, 50.0, 0)],
+        # a stop rule's run, which end_to_end.py does not time: timed as SPEQ per phase update
+        ("speq_adaptive", "A-v0", 0): [(100_000, online + 2 * 100_000, 250.0, 10)],
     }
     write_runs(tmp_path, runs)
-    table = harness("report", "--out", str(tmp_path)).stdout
+    timing = [{"system": "speq", "env": "A-v0", "t_random": 1.0, "t_online": 2.0, "t_update": 1.0, "compile": 0.0}]
+    (tmp_path / "minutes.json").write_text(json.dumps({"rows": timing}))
+    table = harness("report", "--out", str(tmp_path), "--minutes", str(tmp_path / "minutes.json")).stdout
     variants = table.split("A-v0: the systems with phases, per seed")[1]
-    assert "| speq | 1 | 750,000 | 1,785,000 | 1.0 | 400.0 |" in variants, variants
-    assert "| speq+n25k | 0 | 250,000 | 785,000 | 1.0 | 300.0 |" in variants, variants
+    # minutes: 5,000 random ms + 95,000 x 2 ms + the phase updates x 1 ms
+    full, short, rule = ((5_000 + 190_000 + updates) / 60_000 for updates in (750_000, 250_000, 100_000))
+    assert f"| speq | 1 | 750,000 | 1,785,000 | {full:.1f} | 400.0 |" in variants, variants
+    assert f"| speq+n25k | 0 | 250,000 | 785,000 | {short:.1f} | 300.0 |" in variants, variants
+    assert f"| speq_adaptive | 0 | 100,000 | 485,000 | {rule:.1f} | 250.0 |" in variants, variants
     # the mean +- sample std over the seeds: 200 and 400 give 300 +- 141.4
-    assert "| speq | mean of 2 | 750,000 +- 0 | 1,785,000 +- 0 | 1.0 +- 0.0 | 300.0 +- 141.4 |" in variants, variants
-    assert "| speq+n25k | mean of 2 | 250,000 +- 0 | 785,000 +- 0 | 1.0 +- 0.0 | 200.0 +- 141.4 |" in variants, variants
+    assert f"| speq | mean of 2 | 750,000 +- 0 | 1,785,000 +- 0 | {full:.1f} +- 0.0 | 300.0 +- 141.4 |" in variants
+    assert f"| speq+n25k | mean of 2 | 250,000 +- 0 | 785,000 +- 0 | {short:.1f} +- 0.0 | 200.0 +- 141.4 |" in variants
     assert "| sac |" not in variants.split("\n\n")[1], variants
 
 
