@@ -11,6 +11,7 @@ from stable_baselines3.common.noise import NormalActionNoise
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
+from sb3_speq.speq.early_stopping import EarlyStopping
 from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
 
@@ -34,7 +35,7 @@ class Preset:
     """
     One system of the paper: ``algo`` ``"sac"`` (SB3's SAC) or ``"speq"`` (this engine), its constructor
     ``kwargs`` and ``policy_kwargs``, whether it takes ``ENV_SETTINGS``' dropout rate and target entropy, an
-    ``exploration_noise`` for ``exploration="mean"``, and ``early_stopping`` in updates at scale 1.
+    ``exploration_noise`` for ``exploration="mean"``, and ``early_stopping``'s fields (its update counts at scale 1).
     """
 
     name: str
@@ -45,7 +46,7 @@ class Preset:
     env_dropout: bool = False
     env_target_entropy: bool = True
     exploration_noise: float | None = None
-    early_stopping: dict[str, int] | None = None
+    early_stopping: dict[str, Any] | None = None
 
 
 def _droq(utd: int, name: str | None = None) -> Preset:
@@ -133,6 +134,17 @@ def scaled_defaults(algo: str, scale: float = 1.0) -> dict[str, int]:
     return {name: max(int(value * scale), 1) for name, value in values.items()}
 
 
+def _scaled_stopping(settings: dict[str, Any], scale: float) -> dict[str, Any]:
+    """A preset's early stopping at ``scale``: its update counts shrink with N, a ``lag`` stays a multiple of checks."""
+    scaled = {"check_freq": EarlyStopping.check_freq, **settings}
+    for name in ("patience", "check_freq", "min_steps"):
+        if name in scaled:
+            scaled[name] = max(int(scaled[name] * scale), 1 if name != "min_steps" else 0)
+    if settings.get("lag") is not None:
+        scaled["lag"] = settings["lag"] // settings.get("check_freq", EarlyStopping.check_freq) * scaled["check_freq"]
+    return scaled
+
+
 def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any) -> SAC:
     """
     A preset's SB3 ``SAC`` or ``SPEQ`` with the paper's settings (5,000 random steps, F = 10k, N = 75k, the env's
@@ -160,7 +172,7 @@ def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale:
         policy_kwargs["dropout_rate"] = env_settings["dropout_rate"]
     kwargs.update(spec.kwargs)
     if spec.early_stopping is not None:
-        stopping = {k: max(int(v * scale), 1) for k, v in spec.early_stopping.items()}
+        stopping = _scaled_stopping(spec.early_stopping, scale)
         override = overrides.pop("early_stopping", {})
         kwargs["early_stopping"] = {**stopping, **override} if isinstance(override, dict) else override
     if spec.exploration_noise is not None:

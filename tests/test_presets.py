@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from sb3_speq.presets import PRESETS, dry_count, make_model, model_gradient_count
+from sb3_speq.presets import PRESETS, Preset, dry_count, make_model, model_gradient_count
+from sb3_speq.speq.early_stopping import EarlyStopping
 
 
 @pytest.mark.parametrize(("preset", "millions"), [("sac", 0.9), ("droq", 12.3), ("speq", 5.4)])
@@ -31,3 +32,12 @@ def test_each_preset_runs_and_counts_what_it_did(preset: str) -> None:
 def test_unknown_preset() -> None:
     with pytest.raises(ValueError, match=r"preset must be one of .* got 'dqn'"):
         make_model("dqn", "Pendulum-v1")
+
+
+def test_scale_shrinks_a_presets_update_counts_and_keeps_its_other_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    stopping = {"metric": "converged", "tolerance": 0.05, "patience": 10_000, "check_freq": 1_000, "lag": 10_000}
+    monkeypatch.setitem(PRESETS, "rule", Preset("rule", "a stop rule", "speq", early_stopping=stopping))
+    model = make_model("rule", "Pendulum-v1", scale=0.57)
+    # int(10_000 * 0.57) is 5,699: the lag is 10 checks of the scaled check_freq, not a rounded product
+    assert model.early_stopping == EarlyStopping(metric="converged", tolerance=0.05, patience=5_699, check_freq=570, lag=5_700)
+    assert stopping["patience"] == 10_000  # the preset itself is untouched
