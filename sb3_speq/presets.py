@@ -137,11 +137,12 @@ def scaled_defaults(algo: str, scale: float = 1.0) -> dict[str, int]:
 def _scaled_stopping(settings: dict[str, Any], scale: float) -> dict[str, Any]:
     """A preset's early stopping at ``scale``: its update counts shrink with N, a ``lag`` stays a multiple of checks."""
     scaled = {"check_freq": EarlyStopping.check_freq, **settings}
+    lag_checks = scaled["lag"] // scaled["check_freq"] if scaled.get("lag") is not None else None
     for name in ("patience", "check_freq", "min_steps"):
         if name in scaled:
             scaled[name] = max(int(scaled[name] * scale), 1 if name != "min_steps" else 0)
-    if settings.get("lag") is not None:
-        scaled["lag"] = settings["lag"] // settings.get("check_freq", EarlyStopping.check_freq) * scaled["check_freq"]
+    if lag_checks is not None:
+        scaled["lag"] = lag_checks * scaled["check_freq"]
     return scaled
 
 
