@@ -59,7 +59,7 @@ HARNESS_KEYS = {
     "preset": "--systems",
 }
 #: the paper's order of systems in tables and legends
-ORDER = ["sac", "speq_no_phases", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive"]
+ORDER = ["sac", "speq_no_phases", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive", "speq_converged"]
 FIELDS = [
     "system",
     "env",

@@ -106,6 +106,15 @@ PRESETS: dict[str, Preset] = {
             env_dropout=True,
             early_stopping={"patience": 10_000, "check_freq": 1_000},
         ),
+        # the setting benchmarks/convergence_study.py chose (docs/adaptive.md): the fewest mean updates of
+        # those that stop at or after the return's plateau at all six checkpoints of the offline study
+        Preset(
+            "speq_converged",
+            "SPEQ whose phases stop once the critics' values have converged (N is the maximum)",
+            "speq",
+            env_dropout=True,
+            early_stopping={"metric": "converged", "tolerance": 0.01, "patience": 2_000, "check_freq": 1_000, "lag": 10_000},
+        ),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
         Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq", {"n_target_critics": 2}, _REDQ),
         Preset(
@@ -205,8 +214,9 @@ class GradientCount:
 
 def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: float = 1.0, **overrides: Any) -> GradientCount:
     """
-    The gradient steps a preset makes in ``env_steps`` (at most, for ``speq_adaptive``) without running it,
-    counted as Table 1 does from the first env step (``learning_starts=0``); ``scale``, ``overrides``: :func:`make_model`.
+    The gradient steps a preset makes in ``env_steps`` without running it (at most, for the presets that stop
+    phases early), counted as Table 1 does from the first env step (``learning_starts=0``); ``scale``,
+    ``overrides``: :func:`make_model`.
     """
     spec = PRESETS[preset]
     kw = {**spec.kwargs, **overrides}

@@ -41,3 +41,11 @@ def test_scale_shrinks_a_presets_update_counts_and_keeps_its_other_settings(monk
     # int(10_000 * 0.57) is 5,699: the lag is 10 checks of the scaled check_freq, not a rounded product
     assert model.early_stopping == EarlyStopping(metric="converged", tolerance=0.05, patience=5_699, check_freq=570, lag=5_700)
     assert stopping["patience"] == 10_000  # the preset itself is untouched
+
+
+def test_speq_converged_is_the_setting_the_offline_study_chose() -> None:
+    # docs/adaptive.md, "How the settings are chosen": the change over 10,000 updates under 1% for 2,000 updates
+    model = make_model("speq_converged", "Hopper-v5")
+    chosen = EarlyStopping(metric="converged", tolerance=0.01, patience=2_000, check_freq=1_000, lag=10_000)
+    assert model.early_stopping == chosen
+    assert model.stabilization_steps == 75_000  # N stays the paper's, as the maximum
