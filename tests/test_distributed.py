@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from tests.postgres import bindir, create_database, postgres_server
+from tests.test_examples import TUNE
 
 optuna = pytest.importorskip("optuna")
 pytest.importorskip("psycopg", reason="the PostgreSQL driver: pip install -e '.[tests]' (or the 'distributed' extra)")
@@ -40,20 +41,6 @@ ZOO = str(Path(sys.executable).parent / "rl_zoo3")
 #: an RL Zoo tuning run of SPEQ on Pendulum, 300 env steps a trial
 ZOO_OPTIMIZE = [ZOO, "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "300", "-optimize"]
 TINY = ["learning_starts:100", "policy_kwargs:dict(net_arch=[32])"]
-TUNE = [
-    sys.executable,
-    str(ROOT / "examples" / "tune_speq.py"),
-    "--learning-starts",
-    "100",
-    "--freq-range",
-    "100",
-    "200",
-    "--steps-range",
-    "10",
-    "30",
-    "--eval-episodes",
-    "1",
-]
 COMPLETE, FAIL, RUNNING = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.FAIL, optuna.trial.TrialState.RUNNING)
 
 

@@ -7,6 +7,21 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+#: examples/tune_speq.py with tiny settings (tests/test_distributed.py runs it too)
+TUNE = [
+    sys.executable,
+    str(ROOT / "examples" / "tune_speq.py"),
+    "--learning-starts",
+    "100",
+    "--freq-range",
+    "100",
+    "200",
+    "--steps-range",
+    "10",
+    "30",
+    "--eval-episodes",
+    "1",
+]
 
 
 def test_quickstart_trains_and_evaluates(tmp_path: Path) -> None:
@@ -54,21 +69,7 @@ def test_docs_build(tmp_path: Path) -> None:
 def _tune(*args: str, ok: bool = True) -> str:
     """Run examples/tune_speq.py with tiny settings (and ``args``); return its stdout (its stderr if not ``ok``)."""
     result = subprocess.run(
-        [
-            sys.executable,
-            str(ROOT / "examples" / "tune_speq.py"),
-            "--learning-starts",
-            "100",
-            "--freq-range",
-            "100",
-            "200",
-            "--steps-range",
-            "10",
-            "30",
-            "--eval-episodes",
-            "1",
-            *args,
-        ],
+        [*TUNE, *args],
         capture_output=True,
         text=True,
         timeout=600,
