@@ -498,7 +498,7 @@ def phase_variant_table(final: dict[tuple[str, str, int], dict]) -> list[str]:
             for v in group:
                 lines.append(
                     f"| {s} | {v['seed']} | {phase_updates(v):,.0f} | {v['gradient_steps']:,.0f} | "
-                    f"{v['minutes']:,.1f} | {v['mean_return']:.1f} |"
+                    f"{v['minutes']:,.1f} | {v['mean_return']:,.1f} |"
                 )
             cells = [[phase_updates(v) for v in group], [v["gradient_steps"] for v in group]]
             lines.append(
