@@ -452,6 +452,11 @@ def load_minutes(path: Path | None) -> dict[tuple[str, str], dict]:
     return {(r["system"], r["env"]): r for r in json.loads(path.read_text())["rows"]}
 
 
+def system_rank(system: str) -> tuple[int, str]:
+    """Where a system goes in tables and legends: the paper's order, then the others (tagged variants) by name."""
+    return (ORDER.index(system) if system in ORDER else len(ORDER), system)
+
+
 def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
     """
     The minutes a row's run took to its env steps and phase updates at the timings measured alike (end_to_end.py's
@@ -474,10 +479,17 @@ def measured_minutes(timing: dict[tuple[str, str], dict], row: dict) -> float:
 
 
 def phase_updates(row: dict) -> float:
-    """A run's phase updates to a row: its gradient steps beyond the online ones (2 critics + the actor per
-    online step at UTD 1), over the 2 critics a phase update trains."""
-    online = max(row["env_steps"] - max(int(5_000 * row["scale"]), 1), 0)
-    return max(row["gradient_steps"] - 3 * online, 0) / 2
+    """A run's phase updates to a row: its gradient steps beyond the online ones that its preset makes (SAC, SPEQ:
+    2 critics + the actor per online step; DroQ: 20 updates of 2 critics + the actor), over its critics."""
+    from sb3_speq.presets import PRESETS, dry_count
+
+    preset = row["system"].split("+")[0]
+    random_steps = max(int(5_000 * row["scale"]), 1)
+    if preset not in PRESETS:
+        online = max(row["env_steps"] - random_steps, 0)
+        return max(row["gradient_steps"] - 3 * online, 0) / 2
+    count = dry_count(preset, row["env_steps"], random_steps, row["scale"], stabilization_freq=0)
+    return max(row["gradient_steps"] - count.total, 0) / count.n_critics
 
 
 def phase_variant_table(final: dict[tuple[str, str, int], dict]) -> list[str]:
@@ -624,7 +636,7 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     figures.mkdir(parents=True, exist_ok=True)
     main_rows = [r for r in rows if not r["budget_of"]]
     final = final_rows(main_rows)
-    systems = sorted({k[0] for k in final}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
+    systems = sorted({k[0] for k in final}, key=system_rank)
     envs = sorted({k[1] for k in final})
     scales = sorted({r["scale"] for r in rows})
 
@@ -677,7 +689,7 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
             if key not in last or r["env_steps"] >= last[key]["env_steps"]:
                 last[key] = r
         budget_envs = sorted({k[1] for k in last})
-        budget_systems = sorted({k[0] for k in last}, key=lambda s: ORDER.index(s) if s in ORDER else len(ORDER))
+        budget_systems = sorted({k[0] for k in last}, key=system_rank)
         budget_of = sorted({r["budget_of"] for r in budget_rows if r["budget_of"]})
         lines += [
             "",
@@ -797,9 +809,7 @@ def phase_table(out: Path) -> list[str]:
         "| system | env | runs | phases | phase updates | per phase | stopped early | phase minutes | validation share |"
     ]
     lines += ["|---|---|---|---|---|---|---|---|---|"]
-    for (system, env), runs in sorted(
-        by_key.items(), key=lambda kv: (kv[0][1], ORDER.index(kv[0][0]) if kv[0][0] in ORDER else 99)
-    ):
+    for (system, env), runs in sorted(by_key.items(), key=lambda kv: (kv[0][1], system_rank(kv[0][0]))):
         updates = [sum(r["updates"] for r in run) for run in runs]
         phases = [len(run) for run in runs]
         seconds = [sum(r["seconds"] for r in run) for run in runs]
@@ -865,7 +875,7 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
         for r in rows:
             if r["env"] == env:
                 groups.setdefault((r["system"], r["budget_of"]), {}).setdefault(r["seed"], []).append(r)
-        order = sorted(groups, key=lambda k: (ORDER.index(k[0]) if k[0] in ORDER else len(ORDER), k[1]))
+        order = sorted(groups, key=lambda k: (system_rank(k[0]), k[1]))
         fig, axes = plt.subplots(1, len(x_keys), figsize=(15, 4.6))
         for i, key in enumerate(order):
             runs = [sorted(run, key=lambda r: (r["env_steps"], r["gradient_steps"])) for run in groups[key].values()]

@@ -263,7 +263,8 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
 
 
 def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
-    # fixed N = 75,000 (10 phases) against a tagged N = 25,000; SAC makes no phases and stays out of the table
+    # fixed N = 75,000 (10 phases) against a tagged N = 25,000; SAC and DroQ (20 critic updates per env step,
+    # gradient steps far beyond UTD 1's) make no phases and stay out of the table
     online = 3 * 95_000
     runs = {
         ("speq", "A-v0", 0): [(100_000, online + 2 * 750_000, 200.0, 10)],
@@ -271,6 +272,7 @@ def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
         ("speq+n25k", "A-v0", 0): [(100_000, online + 2 * 250_000, 300.0, 10)],
         ("speq+n25k", "A-v0", 1): [(100_000, online + 2 * 250_000, 100.0, 10)],
         ("sac", "A-v0", 0): [(100_000, online, 50.0, 0)],
+        ("droq", "A-v0", 0): [(100_000, 41 * 95_000, 300.0, 0)],
         # a stop rule's run, which end_to_end.py does not time: timed as SPEQ per phase update
         ("speq_adaptive", "A-v0", 0): [(100_000, online + 2 * 100_000, 250.0, 10)],
     }
@@ -287,7 +289,7 @@ def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
     # the mean +- sample std over the seeds: 200 and 400 give 300 +- 141.4
     assert f"| speq | mean of 2 | 750,000 +- 0 | 1,785,000 +- 0 | {full:.1f} +- 0.0 | 300.0 +- 141.4 |" in variants
     assert f"| speq+n25k | mean of 2 | 250,000 +- 0 | 785,000 +- 0 | {short:.1f} +- 0.0 | 200.0 +- 141.4 |" in variants
-    assert "| sac |" not in variants.split("\n\n")[1], variants
+    assert "| sac |" not in variants.split("\n\n")[1] and "| droq |" not in variants.split("\n\n")[1], variants
 
 
 def test_the_iqm_bootstrap_resamples_seeds_within_each_env() -> None:
@@ -304,3 +306,16 @@ def test_the_iqm_bootstrap_resamples_seeds_within_each_env() -> None:
     lo, hi = reproduce.bootstrap_ci([np.concatenate(groups)], np.mean)
     assert lo < 0.3 and hi > 0.7
     assert np.isnan(reproduce.sample_std([1.0])) and reproduce.sample_std([1.0, 3.0]) == np.sqrt(2.0)
+
+
+def test_tagged_variants_are_ordered_by_name_whatever_the_hash_seed() -> None:
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
+    assert spec is not None and spec.loader is not None
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    # the paper's systems in the paper's order, then the variants by name (not by a set's iteration order)
+    systems = {"speq_adaptive+warmup35k", "speq", "speq+n25k", "sac", "droq"}
+    ranked = sorted(systems, key=reproduce.system_rank)
+    assert ranked == ["sac", "droq", "speq", "speq+n25k", "speq_adaptive+warmup35k"]
