@@ -524,7 +524,7 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
     """
     The paper's claim at equal env steps: SAC, the no-phase control, SPEQ and DroQ per env and over the envs
     that SPEQ and DroQ both ran, SPEQ's ratios to DroQ beside the paper's, and what the phases and the
-    critics each add (differences of means with bootstrap intervals).
+    critics each add and SPEQ's difference to DroQ (differences of means with bootstrap intervals).
     """
     systems = [s for s in CLAIM if any(k[0] == s for k in final)]
     if "speq" not in systems or len(systems) < 2:
@@ -554,7 +554,12 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
             f"| the paper (Table 1, 300k, 4 envs) | {PAPER_RATIOS[0]:.2f} | {PAPER_RATIOS[1]:.2f} | {PAPER_RATIOS[2]:.2f} |"
         )
         lines.append(f"| measured | {ratios['gradient_steps']:.2f} | {ratios['minutes']:.2f} | {ratios['mean_return']:.2f} |")
-    pairs = [("speq", "speq_no_phases", "phases"), ("speq_no_phases", "sac", "critics"), ("speq", "sac", "both")]
+    pairs = [
+        ("speq", "speq_no_phases", "phases"),
+        ("speq_no_phases", "sac", "critics"),
+        ("speq", "sac", "both"),
+        ("speq", "droq", "against DroQ"),
+    ]
     differences = []
     for e in envs:
         for a, b, what in pairs:
@@ -570,8 +575,8 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
     if differences:
         lines += [
             "",
-            "What the phases and the critics add (difference of mean scores, 95% bootstrap interval, "
-            "seeds resampled within each system):",
+            "What the phases and the critics add, and SPEQ against DroQ (difference of mean scores, 95% "
+            "bootstrap interval, seeds resampled within each system):",
             "",
         ]
         lines += ["| env | difference | mean | 95% interval |", "|---|---|---|---|", *differences]

@@ -250,6 +250,8 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     # what the phases add over the critics alone, and the critics over SAC: differences of the mean scores
     assert "| A-v0 | phases: speq - speq_no_phases | 100.0 |" in table, table
     assert "| A-v0 | critics: speq_no_phases - sac | 100.0 |" in table, table
+    # SPEQ against DroQ at equal env steps: 300 against 300, an interval from SPEQ's two seeds (DroQ's are equal)
+    assert "| A-v0 | against DroQ: speq - droq | 0.0 | [-100.0, 100.0] |" in table, table
     assert "| B-v0 | phases: speq - speq_no_phases | 500.0 | none: one seed of speq_no_phases |" in table, table
     # the aggregate: every system on A only; the two that ran A and B also over both (each normalised by
     # the best mean on its env: speq's 300 on A, 600 on B)
