@@ -32,7 +32,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -58,11 +58,11 @@ def make_checkpoints(args: argparse.Namespace) -> None:
 
         def _on_step(self) -> bool:
             if self.num_timesteps in wanted:
-                save(self.model, folder / checkpoint_name(args.env, self.num_timesteps, args.seed))
+                save(cast(SPEQ, self.model), folder / checkpoint_name(args.env, self.num_timesteps, args.seed))
                 # after the last one, stop before its step's phase: that phase is the study's to run
                 return self.num_timesteps < wanted[-1]
             elif self.num_timesteps % args.every == 0:  # where an interrupted run resumes
-                save(self.model, folder / f"{args.env}__{args.seed}__latest")
+                save(cast(SPEQ, self.model), folder / f"{args.env}__{args.seed}__latest")
             return True
 
     def save(model: SPEQ, path: Path) -> None:
@@ -79,7 +79,7 @@ def make_checkpoints(args: argparse.Namespace) -> None:
         model.load_replay_buffer(f"{path}_buffer")
         print(f"resumed from {path} at {model.num_timesteps}", flush=True)
     else:
-        model = make_model("speq", args.env, scale=args.scale, seed=args.seed)
+        model = cast(SPEQ, make_model("speq", args.env, scale=args.scale, seed=args.seed))
     if model.num_timesteps < wanted[-1]:
         model.learn(wanted[-1] - model.num_timesteps, callback=SaveAt(), reset_num_timesteps=False)
 
@@ -215,8 +215,9 @@ def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
             model.learn(args.online_steps, reset_num_timesteps=False)
             eval_env = Monitor(gym.make(args.env))
             eval_env.reset(seed=seed)
-            mean, _ = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
-            scores.append(float(mean))
+            result = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
+            mean = cast(float, result[0])  # no episode lists were asked for
+            scores.append(mean)
             print(f"{args.env} {at}: N = {n_updates}, repeat {repeat}: return {mean:.1f}", flush=True)
         std = float(np.std(scores, ddof=1)) if len(scores) > 1 else float("nan")
         seconds = time.perf_counter() - started
@@ -275,8 +276,8 @@ def report(args: argparse.Namespace) -> None:
             label = f"{data['env']} {data['at']:,}"
             stds = [r["std"] if "returns" in r else 0.0 for r in by_n.values()]
             ax.errorbar(list(by_n), [r["return"] for r in by_n.values()], yerr=stds, marker="o", capsize=3, label=label)
-            cells = [return_cell(by_n[n]) if n in by_n else "" for n in args.n]
-            print(f"| {data['env']} | {data['at']:,} | " + " | ".join(cells) + " |")
+            by_column = [return_cell(by_n[n]) if n in by_n else "" for n in args.n]
+            print(f"| {data['env']} | {data['at']:,} | " + " | ".join(by_column) + " |")
         ax.set_xlabel("N (updates of the phase)")
         ax.set_ylabel(f"return after {json.loads(return_files[0].read_text())['online_steps']:,} more env steps")
         ax.legend(fontsize=7)

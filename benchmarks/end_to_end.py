@@ -32,14 +32,16 @@ import platform
 import subprocess
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_speq import SPEQ
 from sb3_speq.presets import make_model
 from sb3_speq.speq.callbacks import StabilizationCallback
+from sb3_speq.speq.phase import PhaseStats
 from sb3_speq.speq.schedule import phases_due
 
 SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
@@ -64,7 +66,7 @@ class PhaseClock(StabilizationCallback):
         super().__init__()
         self.seconds: list[float] = []
 
-    def on_phase_end(self, stats: dict[str, float]) -> None:
+    def on_phase_end(self, stats: PhaseStats) -> None:
         self.seconds.append(stats["seconds"])
 
 
@@ -95,12 +97,13 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     t_online = float(np.median([c.mean() for c in np.array_split(online, args.chunks)]))
     row: dict[str, Any] = {"system": system, "env": env_id, "t_random": 1e3 * t_random, "t_online": 1e3 * t_online}
     row.update(t_update=0.0, compile=0.0, horizon_seconds=total)
-    online_compiled = getattr(model, "_row_loss", None) is not None and model._row_loss.compiled
+    row_loss = getattr(model, "_row_loss", None)
+    online_compiled = row_loss is not None and row_loss.compiled
     if online_compiled:  # compiled in the first online update (SPEQ's UTD 1 stays eager: its phases compile)
         row.update(compile=max(float(online[0]) - t_online, 0.0))
     if system == "speq":
         (first,) = phases.seconds
-        warm = model.stabilize(args.phase_updates)["seconds"]
+        warm = cast(SPEQ, model).stabilize(args.phase_updates)["seconds"]
         row.update(t_update=1e3 * warm / args.phase_updates, compile=max(first - warm, 0.0))
     row["online_compiled"] = online_compiled
     row["minutes_100k"], row["minutes_300k"] = minutes(row, 100_000), minutes(row, 300_000)

@@ -45,7 +45,7 @@ import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -160,6 +160,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     from sb3_speq import SPEQ
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
     from sb3_speq.speq.callbacks import StabilizationCallback
+    from sb3_speq.speq.phase import PhaseStats
 
     th.set_num_threads(args["threads"])
     preset, overrides = system, args.get("overrides", {})
@@ -222,7 +223,8 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         shutil.rmtree(old, ignore_errors=True)
 
     def evaluate() -> None:
-        mean, std = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
+        result = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
+        mean, std = cast(tuple[float, float], result)  # no episode lists were asked for
         rows.append(
             {
                 "system": system,
@@ -233,8 +235,8 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
                 "env_steps": model.num_timesteps,
                 "gradient_steps": model_gradient_count(model).total,
                 "wall_seconds": round(time.perf_counter() - start, 2),
-                "mean_return": round(float(mean), 2),
-                "std_return": round(float(std), 2),
+                "mean_return": round(mean, 2),
+                "std_return": round(std, 2),
                 "phases": getattr(model, "n_stabilization_phases", 0),
                 "resumed_at": " ".join(map(str, resumed_at)),
             }
@@ -243,12 +245,12 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     class EvaluateAfterPhase(StabilizationCallback):
         """Evaluates the model as each phase left it, and keeps the phase's diagnostics."""
 
-        def on_phase_end(self, stats: dict[str, float]) -> None:
+        def on_phase_end(self, stats: PhaseStats) -> None:
             before = rows[-1]["mean_return"] if rows and rows[-1]["env_steps"] == model.num_timesteps else float("nan")
             evaluate()
             phase_rows.append(
                 {
-                    "phase": model.n_stabilization_phases,
+                    "phase": getattr(model, "n_stabilization_phases", 0),
                     "env_steps": model.num_timesteps,
                     **{k: round(stats[k], 4) for k in PHASE_FIELDS[2 : PHASE_FIELDS.index("return_before")]},
                     "return_before": before,
@@ -851,9 +853,9 @@ def sawtooth_table(rows: list[dict], out: Path) -> list[str]:
             middle, base = (start + end) // 2, after.get(start) if after else at.get(start)
             if base is None or middle not in at or end not in at:
                 continue
-            rises = at[middle] > base
+            rises = int(at[middle] > base)
             count = counts.setdefault((key[1], key[0]), [0, 0, 0])
-            count[0], count[1], count[2] = count[0] + 1, count[1] + rises, count[2] + (rises and at[end] < at[middle])
+            count[0], count[1], count[2] = count[0] + 1, count[1] + rises, count[2] + int(rises and at[end] < at[middle])
     if not counts:
         return []
     lines = ["", "Hopper's sawtooth, per env (phase at S, next at S + F; without phases: the same windows from S):", ""]
@@ -928,16 +930,16 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
         n = min(len(run) for run in runs)
         steps = np.array([r["env_steps"] for r in runs[0][:n]])
         fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-        for key, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
-            bias = np.array([[r[f"q_bias_{key}"] for r in run[:n]] for run in runs])
+        for when, label, color in (("before", "before the phase", "C0"), ("after", "right after the phase", "C1")):
+            bias = np.array([[r[f"q_bias_{when}"] for r in run[:n]] for run in runs])
             axes[0].errorbar(steps, bias.mean(0), yerr=std_or_none(bias), marker="o", capsize=3, color=color, label=label)
         gaps = np.array([[r["next_steps"] for r in run[:n]] for run in runs], dtype=float)
         after = f"{int(np.nanmax(gaps)):,} env steps after the phase" if np.isfinite(gaps).any() else "after the phase"
-        for key, label, color in (
+        for field, label, color in (
             ("return_before", "at the phase (the actor is frozen in it)", "C0"),
             ("return_next", after, "C2"),
         ):
-            ret = np.array([[r[key] for r in run[:n]] for run in runs])
+            ret = np.array([[r[field] for r in run[:n]] for run in runs])
             axes[1].errorbar(steps, ret.mean(0), yerr=std_or_none(ret), marker="o", capsize=3, color=color, label=label)
         mc = np.array([[r["mc_return"] for r in run[:n]] for run in runs])
         axes[0].axhline(0.0, color="grey", lw=0.8)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, overload
 
 import numpy as np
 import torch as th
@@ -89,6 +89,12 @@ class PhaseStats:
 
     def __contains__(self, key: object) -> bool:
         return key in self.as_dict()
+
+    @overload
+    def get(self, key: str) -> float | None: ...
+
+    @overload
+    def get(self, key: str, default: float) -> float: ...
 
     def get(self, key: str, default: float | None = None) -> float | None:
         """A figure by its logged name, or ``default`` (as ``dict.get``)."""
