@@ -216,7 +216,7 @@ def returns(args: argparse.Namespace, at: int) -> dict[str, Any]:
             eval_env = Monitor(gym.make(args.env))
             eval_env.reset(seed=seed)
             result = evaluate_policy(model, eval_env, n_eval_episodes=args.episodes, deterministic=True)
-            mean = cast(float, result[0])  # no episode lists were asked for
+            mean = float(cast(float, result[0]))  # no episode lists were asked for: a plain float
             scores.append(mean)
             print(f"{args.env} {at}: N = {n_updates}, repeat {repeat}: return {mean:.1f}", flush=True)
         std = float(np.std(scores, ddof=1)) if len(scores) > 1 else float("nan")

@@ -235,8 +235,8 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
                 "env_steps": model.num_timesteps,
                 "gradient_steps": model_gradient_count(model).total,
                 "wall_seconds": round(time.perf_counter() - start, 2),
-                "mean_return": round(mean, 2),
-                "std_return": round(std, 2),
+                "mean_return": round(float(mean), 2),
+                "std_return": round(float(std), 2),
                 "phases": getattr(model, "n_stabilization_phases", 0),
                 "resumed_at": " ".join(map(str, resumed_at)),
             }
