@@ -27,6 +27,10 @@ then Table 1, the figures and aggregate metrics (IQM with bootstrap confidence i
 ``--scale`` shrinks the random start steps, F, N and the evaluation interval together; ``--steps``
 is the number of env steps itself. Evaluation as in the paper: every 1,000 env steps (scaled), 10
 deterministic episodes on a separate env. Every figure and table is labelled with the scale it ran at.
+
+A run is checkpointed under ``<out>/checkpoints/<run>/`` at each evaluation and continues from there when
+started again. ``kill -USR1 <pid>`` (every process that trains a run: ``pkill -USR1 -f "reproduce.py run"``)
+checkpoints it after the env step in progress, and it trains on: do it before a machine is taken away.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ import os
 import random
 import re
 import shutil
+import signal
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -108,6 +114,14 @@ PHASE_FIELDS = [
     "return_after",
     *EARLY_STOP_FIELDS,
 ]
+#: set by SIGUSR1: the run in training saves its checkpoint at the next env step, then trains on
+CHECKPOINT_NOW = threading.Event()
+
+
+def checkpoint_on_signal() -> None:
+    """Let SIGUSR1 ask for a checkpoint now, instead of ending the process (main thread only)."""
+    if hasattr(signal, "SIGUSR1") and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGUSR1, lambda signum, frame: CHECKPOINT_NOW.set())
 
 
 def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
@@ -200,6 +214,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         rows, phase_rows, elapsed = state["rows"], state["phase_rows"], state["elapsed"]
         resumed_at = [*state["resumed_at"], model.num_timesteps]
     start = time.perf_counter() - elapsed
+    if args.get("checkpoint"):
+        checkpoint_on_signal()
+        print(f"{name}: training from {model.num_timesteps:,} env steps (pid {os.getpid()})", flush=True)
 
     def save_checkpoint() -> None:
         """Everything the run needs to continue: model, optimizers, buffer, RNG states and the rows so far."""
@@ -268,7 +285,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         def _on_rollout_start(self) -> None:
             # after the update (and any phase) of the step that was just evaluated
             at = model.num_timesteps
-            if args.get("checkpoint") and at % eval_every == 0 and at > 0 and at not in resumed_at:
+            asked = at % eval_every == 0 or CHECKPOINT_NOW.is_set()
+            if args.get("checkpoint") and asked and at > 0 and at not in resumed_at:
+                CHECKPOINT_NOW.clear()
                 save_checkpoint()
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
@@ -1163,6 +1182,8 @@ def main() -> None:
     settings = vars(args) | {"out": str(out), "overrides": overrides, "env_kwargs": env_kwargs}
     jobs = [(s, e, seed) for seed in args.seeds for e in args.envs for s in args.systems]
     check_jobs(jobs, settings)
+    if args.checkpoint:
+        checkpoint_on_signal()  # a SIGUSR1 meant for the workers does not end their parent
     if args.ray is not None:
         failed = run_on_ray(jobs, settings)
         if failed:

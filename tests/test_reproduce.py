@@ -5,12 +5,14 @@ from __future__ import annotations
 import csv
 import json
 import re
+import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from sb3_speq.presets import dry_count
 
@@ -123,6 +125,47 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     # after each phase (every F = 100 steps), and at the end after the last online update
     assert [int(r["env_steps"]) for r in run] == [50, 100, 100, 150, 200, 200, 250, 300, 300, 300]
     assert not state.parent.exists()  # a finished run leaves no checkpoint behind
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGUSR1"), reason="no SIGUSR1 on this platform")
+def test_sigusr1_checkpoints_between_evaluations_and_the_run_trains_on(tmp_path: Path) -> None:
+    # no evaluation before the end (every 1,000 env steps of 300), so the only checkpoint is the one
+    # asked for; the run trains on after it, and a run started again from it makes the same schedule
+    settings = ["--systems", "speq", "--envs", "Pendulum-v1", "--seeds", "0", "--steps", "300", "--scale", "0.01"]
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", *settings]
+    command += ["--eval-episodes", "1", "--eval-every", "1000", "--out", str(tmp_path), "--threads", "1"]
+    command += ["--set", "policy_kwargs=dict(net_arch=[32])", "--tag", "small"]
+    state = tmp_path / "checkpoints" / "speq+small__Pendulum-v1__0" / "state.json"
+    first = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert first.stdout is not None
+    assert "training from 0 env steps" in first.stdout.readline()  # printed once SIGUSR1 is handled
+    first.send_signal(signal.SIGUSR1)
+    deadline = time.monotonic() + 600
+    while not state.exists() and first.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert state.exists(), "SIGUSR1 must save a checkpoint"
+    assert first.wait(timeout=600) == 0, "the run must train on after the checkpoint"
+    first.stdout.close()
+    finished = rows(tmp_path / "runs" / "speq+small__Pendulum-v1__0.csv")
+    assert int(finished[-1]["env_steps"]) == 300 and finished[-1]["resumed_at"] == ""
+
+    # the checkpoint is gone with the finished run: ask for one again, kill the run, start it again
+    (tmp_path / "runs" / "speq+small__Pendulum-v1__0.csv").unlink()
+    second = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert second.stdout is not None and "training from 0" in second.stdout.readline()
+    second.send_signal(signal.SIGUSR1)
+    while not state.exists() and second.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    second.kill()
+    second.wait()
+    second.stdout.close()
+    assert state.exists() and json.loads(state.read_text())["rows"] == []  # before any evaluation
+    resumed = subprocess.run(command, check=True, capture_output=True, text=True, timeout=900)
+    at = int(re.search(r"training from ([\d,]+) env steps", resumed.stdout)[1].replace(",", ""))  # type: ignore[index]
+    assert 0 < at < 300
+    run = rows(tmp_path / "runs" / "speq+small__Pendulum-v1__0.csv")
+    assert run[-1]["resumed_at"] == str(at) and int(run[-1]["env_steps"]) == 300
+    assert int(run[-1]["gradient_steps"]) == dry_count("speq", 300, learning_starts=50, scale=0.01).total
 
 
 def refused(*args: str) -> str:
