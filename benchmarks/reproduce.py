@@ -115,13 +115,14 @@ PHASE_FIELDS = [
     *EARLY_STOP_FIELDS,
 ]
 #: set by SIGUSR1: the run in training saves its checkpoint at the next env step, then trains on
-CHECKPOINT_NOW = threading.Event()
+#: (a plain dict, not a ``threading.Event``: Ray pickles this script's functions with their globals)
+CHECKPOINT_NOW = {"asked": False}
 
 
 def checkpoint_on_signal() -> None:
     """Let SIGUSR1 ask for a checkpoint now, instead of ending the process (main thread only)."""
     if hasattr(signal, "SIGUSR1") and threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGUSR1, lambda signum, frame: CHECKPOINT_NOW.set())
+        signal.signal(signal.SIGUSR1, lambda signum, frame: CHECKPOINT_NOW.update(asked=True))
 
 
 def run_one(system: str, env_id: str, seed: int, args: dict) -> str:
@@ -285,9 +286,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         def _on_rollout_start(self) -> None:
             # after the update (and any phase) of the step that was just evaluated
             at = model.num_timesteps
-            asked = at % eval_every == 0 or CHECKPOINT_NOW.is_set()
+            asked = at % eval_every == 0 or CHECKPOINT_NOW["asked"]
             if args.get("checkpoint") and asked and at > 0 and at not in resumed_at:
-                CHECKPOINT_NOW.clear()
+                CHECKPOINT_NOW["asked"] = False
                 save_checkpoint()
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
