@@ -31,6 +31,8 @@ deterministic episodes on a separate env. Every figure and table is labelled wit
 A run is checkpointed under ``<out>/checkpoints/<run>/`` at each evaluation and continues from there when
 started again. ``kill -USR1 <pid>`` (every process that trains a run: ``pkill -USR1 -f "reproduce.py run"``)
 checkpoints it after the env step in progress, and it trains on: do it before a machine is taken away.
+``status --out DIR`` lists every run there, done or in progress, with its env steps and last score so far
+(``--export DIR2`` writes each unfinished run's evaluations so far as CSVs).
 """
 
 from __future__ import annotations
@@ -141,24 +143,68 @@ def done_message(result: dict[str, Any]) -> str:
     return f"done {result['name']}: return {last['mean_return']} after {last['env_steps']} steps in {last['wall_seconds']} s"
 
 
+def write_csv(path: Path, fields: list[str], rows: list[dict]) -> None:
+    """``rows`` as a CSV at ``path`` (its folder made)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fields)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def write_run(out: Path, result: dict[str, Any]) -> None:
     """A finished run's files: its phases' CSV and settings first, then its CSV at once (a run is done only then)."""
     path = out / "runs" / f"{result['name']}.csv"
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, FIELDS)
-        writer.writeheader()
-        writer.writerows(result["rows"])
+    write_csv(tmp, FIELDS, result["rows"])
     if result["phase_rows"]:
-        phase_path = out / "phases" / f"{result['name']}.csv"
-        phase_path.parent.mkdir(parents=True, exist_ok=True)
-        with phase_path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, PHASE_FIELDS)
-            writer.writeheader()
-            writer.writerows(result["phase_rows"])
+        write_csv(out / "phases" / f"{result['name']}.csv", PHASE_FIELDS, result["phase_rows"])
     path.with_suffix(".json").write_text(json.dumps(result["settings"], indent=1) + "\n")  # what the run ran with
     os.replace(tmp, path)
+
+
+def run_states(out: Path) -> list[tuple[str, str, list[dict], dict[str, Any] | None]]:
+    """
+    Every run under ``out``: its name, ``"done"`` (its CSV) or ``"in progress"`` (its checkpoint), its
+    evaluations so far, and for a run in progress its checkpoint's state (elapsed seconds, settings).
+    """
+    states: list[tuple[str, str, list[dict], dict[str, Any] | None]] = []
+    finished = {path.stem: path for path in sorted((out / "runs").glob("*.csv"))}
+    for name, path in finished.items():
+        with path.open() as f:
+            states.append((name, "done", list(csv.DictReader(f)), None))
+    checkpoints = sorted((out / "checkpoints").glob("*/state.json"))
+    for state_path in checkpoints:
+        name = state_path.parent.name
+        if name.endswith(".tmp") or name.removesuffix(".old") in finished:
+            continue  # a checkpoint being written, or the spare of a finished run
+        if name.endswith(".old") and (state_path.parents[1] / name.removesuffix(".old")).exists():
+            continue  # the previous checkpoint, while the new one replaces it
+        state = json.loads(state_path.read_text())
+        states.append((name.removesuffix(".old"), "in progress", state["rows"], state))
+    return states
+
+
+def status(out: Path, export: Path | None = None) -> list[str]:
+    """
+    A table of how far every run under ``out`` has got; with ``export``, each run in progress's evaluations
+    so far as ``<export>/<name>.csv`` (and its settings as ``.json``), columns as a finished run's CSV.
+    """
+    lines = [
+        "| run | state | env steps | gradient steps | last score | minutes so far | resumed at |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, state, evaluations, checkpoint in run_states(out):
+        last = evaluations[-1] if evaluations else {}
+        seconds = checkpoint["elapsed"] if checkpoint is not None else float(last.get("wall_seconds", 0.0))
+        cells = [int(last.get("env_steps", 0)), int(last.get("gradient_steps", 0))]
+        score = f"{float(last['mean_return']):,.1f}" if last else "no evaluation yet"
+        resumed = last.get("resumed_at", "") or "-"
+        lines.append(f"| {name} | {state} | {cells[0]:,} | {cells[1]:,} | {score} | {seconds / 60:,.1f} | {resumed} |")
+        if export is not None and checkpoint is not None:
+            write_csv(export / f"{name}.csv", FIELDS, evaluations)
+            (export / f"{name}.json").write_text(json.dumps(checkpoint["settings"], indent=1) + "\n")
+    return lines
 
 
 def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]:
@@ -1149,8 +1195,22 @@ def main() -> None:
         help="minutes.json of benchmarks/end_to_end.py: minutes measured alike for every system (default: the runs' "
         "own wall clocks)",
     )
+    stat = sub.add_parser("status", help="how far every run under --out has got: done, or in progress (checkpointed)")
+    stat.add_argument("--out", default="benchmarks/results/reproduce")
+    stat.add_argument(
+        "--export",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="write each run in progress's evaluations so far as DIR/<run>.csv (not into --out/runs: a run there is done)",
+    )
     args = parser.parse_args()
     out = Path(args.out)
+    if args.command == "status":
+        if not out.is_dir():
+            parser.error(f"--out: no folder {out}")
+        print("\n".join(status(out, args.export)))
+        return
     if args.command == "report":
         if args.minutes is not None and not args.minutes.is_file():
             parser.error(f"--minutes: no file {args.minutes} (benchmarks/end_to_end.py writes minutes.json)")

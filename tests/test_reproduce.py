@@ -113,10 +113,19 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     first.wait()
     csv_path = tmp_path / "runs" / "speq+small__Pendulum-v1__0.csv"
     assert state.exists() and not csv_path.exists(), "the run must be stopped after a checkpoint, before its end"
-    checkpointed = json.loads(state.read_text())["rows"][-1]["env_steps"]
+    saved = json.loads(state.read_text())["rows"]
+    checkpointed = saved[-1]["env_steps"]
     assert 0 < checkpointed < 300
+    # status: the run is in progress at its checkpoint, and --export writes its evaluations so far
+    listed = harness("status", "--out", str(tmp_path), "--export", str(tmp_path / "so_far")).stdout
+    assert f"| speq+small__Pendulum-v1__0 | in progress | {checkpointed:,} |" in listed, listed
+    exported = rows(tmp_path / "so_far" / "speq+small__Pendulum-v1__0.csv")
+    assert [(int(r["env_steps"]), float(r["mean_return"])) for r in exported] == [
+        (r["env_steps"], r["mean_return"]) for r in saved
+    ]
 
     subprocess.run(command, check=True, capture_output=True, timeout=900)
+    assert "| speq+small__Pendulum-v1__0 | done | 300 |" in harness("status", "--out", str(tmp_path)).stdout
     run = rows(csv_path)
     assert int(run[-1]["env_steps"]) == 300
     assert int(run[-1]["gradient_steps"]) == dry_count("speq", 300, learning_starts=50, scale=0.01).total
