@@ -207,6 +207,40 @@ def status(out: Path, export: Path | None = None) -> list[str]:
     return lines
 
 
+def save_checkpoint(checkpoint: Path, model: Any, state: dict[str, Any]) -> None:
+    """
+    Everything a run needs to continue, in ``checkpoint``: the model with its optimizers, the replay buffer,
+    the RNG states and ``state`` (the rows so far, elapsed seconds, settings); the old one goes only once
+    the new one is in place.
+    """
+    import torch as th
+
+    tmp = checkpoint.with_name(checkpoint.name + ".tmp")
+    tmp.mkdir(parents=True, exist_ok=True)
+    model.save(tmp / "model.zip")
+    model.save_replay_buffer(tmp / "replay_buffer.pkl")
+    th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
+    (tmp / "state.json").write_text(json.dumps(state))
+    old = checkpoint.with_name(checkpoint.name + ".old")
+    if checkpoint.exists():
+        os.replace(checkpoint, old)
+    os.replace(tmp, checkpoint)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def load_checkpoint(checkpoint: Path, model: Any, device: str) -> Any:
+    """The model of ``checkpoint`` (in place of ``model``, on its env) with its replay buffer, and the RNG states."""
+    import torch as th
+
+    model = type(model).load(checkpoint / "model.zip", env=model.get_env(), device=device)
+    model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
+    rng = th.load(checkpoint / "rng.pt", weights_only=False)
+    th.set_rng_state(rng["torch"])
+    np.random.set_state(rng["numpy"])
+    random.setstate(rng["random"])
+    return model
+
+
 def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]:
     """
     Train one (system, env, seed), evaluating as it goes, checkpointed under ``<out>/checkpoints/<name>/``
@@ -252,39 +286,13 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         changed = settings_changed(state.get("settings", recorded), recorded)
         if changed:  # checked before any run for local checkpoints; a Ray node's are checked here
             raise ValueError(f"{name}: the checkpoint {checkpoint} was made with other settings (recorded, now): {changed}")
-        model = type(model).load(checkpoint / "model.zip", env=model.get_env(), device=args["device"])
-        model.load_replay_buffer(checkpoint / "replay_buffer.pkl")
-        rng = th.load(checkpoint / "rng.pt", weights_only=False)
-        th.set_rng_state(rng["torch"])
-        np.random.set_state(rng["numpy"])
-        random.setstate(rng["random"])
+        model = load_checkpoint(checkpoint, model, args["device"])
         rows, phase_rows, elapsed = state["rows"], state["phase_rows"], state["elapsed"]
         resumed_at = [*state["resumed_at"], model.num_timesteps]
     start = time.perf_counter() - elapsed
     if args.get("checkpoint"):
         checkpoint_on_signal()
         print(f"{name}: training from {model.num_timesteps:,} env steps (pid {os.getpid()})", flush=True)
-
-    def save_checkpoint() -> None:
-        """Everything the run needs to continue: model, optimizers, buffer, RNG states and the rows so far."""
-        tmp = checkpoint.with_name(checkpoint.name + ".tmp")
-        tmp.mkdir(parents=True, exist_ok=True)
-        model.save(tmp / "model.zip")
-        model.save_replay_buffer(tmp / "replay_buffer.pkl")
-        th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
-        state = {
-            "rows": rows,
-            "phase_rows": phase_rows,
-            "elapsed": time.perf_counter() - start,
-            "resumed_at": resumed_at,
-            "settings": recorded,
-        }
-        (tmp / "state.json").write_text(json.dumps(state))
-        old = checkpoint.with_name(checkpoint.name + ".old")
-        if checkpoint.exists():
-            os.replace(checkpoint, old)
-        os.replace(tmp, checkpoint)  # the previous checkpoint goes only once the new one is in place
-        shutil.rmtree(old, ignore_errors=True)
 
     def evaluate() -> None:
         result = evaluate_policy(model, eval_env, n_eval_episodes=args["eval_episodes"], deterministic=True)
@@ -335,7 +343,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
             asked = at % eval_every == 0 or CHECKPOINT_NOW["asked"]
             if args.get("checkpoint") and asked and at > 0 and at not in resumed_at:
                 CHECKPOINT_NOW["asked"] = False
-                save_checkpoint()
+                seconds = time.perf_counter() - start
+                state = {"rows": rows, "phase_rows": phase_rows, "elapsed": seconds, "resumed_at": resumed_at}
+                save_checkpoint(checkpoint, model, {**state, "settings": recorded})
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
     callbacks: list[BaseCallback] = [Evaluate()]
