@@ -651,10 +651,11 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
                     interval = f"[{lo:,.1f}, {hi:,.1f}]"
                 differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | {interval} |")
     if differences:
+        against = ", and SPEQ against DroQ" if both else ""  # named only where DroQ's runs are in the table
         lines += [
             "",
-            "What the phases and the critics add, and SPEQ against DroQ (difference of mean scores, 95% "
-            "bootstrap interval, seeds resampled within each system):",
+            f"What the phases and the critics add{against} (difference of mean scores, 95% bootstrap interval, "
+            "seeds resampled within each system):",
             "",
         ]
         lines += ["| env | difference | mean | 95% interval |", "|---|---|---|---|", *differences]

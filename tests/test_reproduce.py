@@ -56,6 +56,8 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
     table = (tmp_path / "table1.md").read_text()
     assert f"| speq | {speq_budget:,} |" in table
     assert "At the gradient budget of speq (Figure 3)" in table
+    # SAC and SPEQ alone: their difference, under a heading that names no DroQ
+    assert "What the phases and the critics add (difference" in table and "| Pendulum-v1 | both: speq - sac |" in table
     # SPEQ's own run ends on its budget, so it is in the Figure 3 table beside the stopped SAC run
     budget_table = table.split("At the gradient budget of speq")[1].split("Stabilization phases")[0]
     assert re.search(rf"\| speq \| [-\d.,]+ \(1\) \| 200 \| {speq_budget:,} \|", budget_table), budget_table
@@ -304,6 +306,7 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     assert "| A-v0 | critics: speq_no_phases - sac | 100.0 |" in table, table
     # SPEQ against DroQ at equal env steps: 300 against 300, an interval from SPEQ's two seeds (DroQ's are equal)
     assert "| A-v0 | against DroQ: speq - droq | 0.0 | [-100.0, 100.0] |" in table, table
+    assert "What the phases and the critics add, and SPEQ against DroQ (" in table, table
     assert "| B-v0 | phases: speq - speq_no_phases | 500.0 | none: one seed of speq_no_phases |" in table, table
     # the aggregate: every system on A only; the two that ran A and B also over both (each normalised by
     # the best mean on its env: speq's 300 on A, 600 on B)
