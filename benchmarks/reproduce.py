@@ -703,12 +703,116 @@ def aggregate(
     return lines, summary
 
 
+def budget_runs(rows: list[dict]) -> list[dict]:
+    """
+    The rows of the runs stopped at a gradient budget (Figure 3), with the budget's own system's runs: run
+    without a budget, they end exactly on it.
+    """
+    budget_rows = [r for r in rows if r["budget_of"]]
+    budgeted = {(r["system"], r["env"]) for r in budget_rows}
+    owners = {r["budget_of"] for r in budget_rows}
+    return budget_rows + [
+        r for r in rows if not r["budget_of"] and r["system"] in owners and (r["system"], r["env"]) not in budgeted
+    ]
+
+
+def budget_table(budget_rows: list[dict]) -> list[str]:
+    """Figure 3 as a table: each system's final score and env steps within the same gradient budget."""
+    if not budget_rows:
+        return []
+    last: dict[tuple[str, str, int], dict] = {}
+    for r in budget_rows:
+        key = (r["system"], r["env"], r["seed"])
+        if key not in last or r["env_steps"] >= last[key]["env_steps"]:
+            last[key] = r
+    envs = sorted({k[1] for k in last})
+    budget_of = sorted({r["budget_of"] for r in budget_rows if r["budget_of"]})
+    lines = [
+        "",
+        f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
+        "and the env steps each system reached within the budget",
+        "",
+        "| system | " + " | ".join(f"{e} score | {e} env steps" for e in envs) + " | gradient steps |",
+        "|---|" + "---|---|" * len(envs) + "---|",
+    ]
+    for s in sorted({k[0] for k in last}, key=system_rank):
+        cells = []
+        for e in envs:
+            runs = [v for k, v in last.items() if k[0] == s and k[1] == e]
+            if runs:
+                scores = [v["mean_return"] for v in runs]
+                cells += [f"{mean_std(scores)} ({len(runs)})", f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]
+            else:
+                cells += ["-", "-"]
+        grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
+        lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
+    return lines
+
+
+def per_env_table(final: dict[tuple[str, str, int], dict], systems: list[str], envs: list[str]) -> list[str]:
+    """Each system's final score per env: mean +- sample std over seeds, and the number of runs."""
+    lines = ["", "Per environment (final score mean +- sample std over seeds; one run: its score):", ""]
+    lines += ["| system | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
+    for s in systems:
+        cells = []
+        for e in envs:
+            scores = [v["mean_return"] for k, v in final.items() if k[0] == s and k[1] == e]
+            cells.append(f"{mean_std(scores)} ({len(scores)})" if scores else "-")
+        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def curves(
+    plt: Any, source: list[dict], x_key: str, selected: list[str], title: str, path: Path, x_label: str, budget: bool
+) -> None:
+    """
+    One panel per env of ``source``'s runs of the ``selected`` systems: return against ``x_key``, the mean over
+    seeds with a min-to-max band; ``budget``: one gradient budget, so a linear gradient axis.
+    """
+    import matplotlib.ticker
+
+    panels = sorted({r["env"] for r in source if r["system"] in selected})
+    if not panels:
+        return
+    scales = sorted({r["scale"] for r in source})
+    fig, axes = plt.subplots(1, len(panels), figsize=(max(6.5, 4.5 * len(panels)), 3.8), squeeze=False)
+    for ax, e in zip(axes[0], panels):
+        for s in selected:
+            seeds = sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})
+            runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in seeds]
+            runs = [sorted(run, key=lambda r: r["env_steps"]) for run in runs if run]
+            if not runs:
+                continue
+            n = min(len(run) for run in runs)
+            x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
+            y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
+            keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis
+            color = f"C{selected.index(s)}"  # one colour per system across panels
+            label = f"{s} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
+            ax.plot(x[keep], y.mean(0)[keep], label=label, color=color)
+            ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
+        ax.set_title(e)
+        ax.set_xlabel(x_label)
+        ax.set_ylabel(AXIS_LABELS["mean_return"])
+        if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
+            ax.set_xscale("log")
+        elif x_key != "minutes":
+            ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
+    for ax in axes[0]:
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.suptitle(f"{title}\nscale {', '.join(map(str, scales))}; line: mean over seeds, band: min to max", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
 def report(out: Path, minutes_path: Path | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import matplotlib.ticker
 
     rows = load(out)
     if not rows:
@@ -748,52 +852,10 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
         # the systems that ran every env, compared on all of them (normalised by the best of these systems)
         lines += ["", f"The systems that ran every env ({', '.join(everywhere)}), over all of them:", ""]
         lines += aggregate(final, everywhere, envs, minutes_label)[0]
-    lines += ["", "Per environment (final score mean +- sample std over seeds; one run: its score):", ""]
-    lines += ["| system | " + " | ".join(envs) + " |", "|---|" + "---|" * len(envs)]
-    for s in systems:
-        cells = []
-        for e in envs:
-            scores = [v["mean_return"] for k, v in final.items() if k[0] == s and k[1] == e]
-            cells.append(f"{mean_std(scores)} ({len(scores)})" if scores else "-")
-        lines.append(f"| {s} | " + " | ".join(cells) + " |")
+    lines += per_env_table(final, systems, envs)
     lines += claim_table(final, minutes_path)
-    budget_rows = [r for r in rows if r["budget_of"]]
-    # the budget's own system, run without a budget, ends exactly on it: it belongs in the comparison
-    budgeted = {(r["system"], r["env"]) for r in budget_rows}
-    budget_rows += [
-        r
-        for r in main_rows
-        if r["system"] in {b["budget_of"] for b in budget_rows} and (r["system"], r["env"]) not in budgeted
-    ]
-    if budget_rows:
-        # Figure 3 as a table: every system stopped at the same gradient budget
-        last: dict[tuple[str, str, int], dict] = {}
-        for r in budget_rows:
-            key = (r["system"], r["env"], r["seed"])
-            if key not in last or r["env_steps"] >= last[key]["env_steps"]:
-                last[key] = r
-        budget_envs = sorted({k[1] for k in last})
-        budget_systems = sorted({k[0] for k in last}, key=system_rank)
-        budget_of = sorted({r["budget_of"] for r in budget_rows if r["budget_of"]})
-        lines += [
-            "",
-            f"At the gradient budget of {', '.join(budget_of)} (Figure 3): final score mean +- std over seeds, "
-            "and the env steps each system reached within the budget",
-            "",
-        ]
-        lines += ["| system | " + " | ".join(f"{e} score | {e} env steps" for e in budget_envs) + " | gradient steps |"]
-        lines += ["|---|" + "---|---|" * len(budget_envs) + "---|"]
-        for s in budget_systems:
-            cells = []
-            for e in budget_envs:
-                runs = [v for k, v in last.items() if k[0] == s and k[1] == e]
-                if runs:
-                    scores = [v["mean_return"] for v in runs]
-                    cells += [f"{mean_std(scores)} ({len(runs)})", f"{np.mean([v['env_steps'] for v in runs]):,.0f}"]
-                else:
-                    cells += ["-", "-"]
-            grads = np.mean([v["gradient_steps"] for k, v in last.items() if k[0] == s])
-            lines.append(f"| {s} | " + " | ".join(cells) + f" | {grads:,.0f} |")
+    budget_rows = budget_runs(rows)
+    lines += budget_table(budget_rows)
     lines += phase_table(out)
     lines += phase_variant_table(final)
     lines += sawtooth_table(main_rows, out)
@@ -801,65 +863,31 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
 
-    def curves(x_key: str, selected: list[str], title: str, filename: str, budget: bool = False) -> None:
-        source = [r for r in (budget_rows if budget else main_rows) if r["system"] in selected]
-        panels = sorted({r["env"] for r in source})
-        if not panels:
-            return
-        fig, axes = plt.subplots(1, len(panels), figsize=(max(6.5, 4.5 * len(panels)), 3.8), squeeze=False)
-        for ax, e in zip(axes[0], panels):
-            for s in selected:
-                seeds = sorted({r["seed"] for r in source if r["system"] == s and r["env"] == e})
-                runs = [[r for r in source if r["system"] == s and r["env"] == e and r["seed"] == seed] for seed in seeds]
-                runs = [sorted(run, key=lambda r: r["env_steps"]) for run in runs if run]
-                if not runs:
-                    continue
-                n = min(len(run) for run in runs)
-                x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
-                y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-                keep = x > 0 if x_key == "gradient_steps" else np.isfinite(x)  # log axis
-                color = f"C{selected.index(s)}"  # one colour per system across panels
-                label = f"{s} (seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))})"
-                ax.plot(x[keep], y.mean(0)[keep], label=label, color=color)
-                ax.fill_between(x[keep], y.min(0)[keep], y.max(0)[keep], alpha=0.2, color=color)
-            ax.set_title(e)
-            ax.set_xlabel(AXIS_LABELS[x_key] if x_key != "minutes" or timing else "wall minutes (shared cores)")
-            ax.set_ylabel(AXIS_LABELS["mean_return"])
-            if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
-                ax.set_xscale("log")
-            elif x_key != "minutes":
-                ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
-        for ax in axes[0]:
-            if ax.lines:
-                ax.legend(fontsize=8)
-        fig.suptitle(f"{title}\nscale {', '.join(map(str, scales))}; line: mean over seeds, band: min to max", fontsize=10)
-        fig.tight_layout()
-        fig.savefig(figures / filename, dpi=110)
-        plt.close(fig)
-        print(f"wrote {figures / filename}")
-
-    overview(rows, out, plt, minutes_label=AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)")
+    minutes_axis = AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)"
+    overview(rows, out, plt, minutes_label=minutes_axis)
     # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
     main_systems = [s for s in systems if s.split("+")[0] in ORDER]
-    curves("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png")
-    curves("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png")
-    curves("minutes", main_systems, "Score against minutes", "score_vs_minutes.png")
-    if budget_rows:
-        curves(
-            "gradient_steps",
-            budget_systems,
-            "Figure 3: all systems at SPEQ's gradient budget",
-            "figure3_equal_budget.png",
-            budget=True,
-        )
+    figure_sets = [
+        ("gradient_steps", main_systems, "Figure 1: score against gradient steps", "figure1_score_vs_gradient_steps.png"),
+        ("env_steps", main_systems, "Score against env steps", "score_vs_env_steps.png"),
+        ("minutes", main_systems, "Score against minutes", "score_vs_minutes.png"),
+    ]
     sweep = [s for s in ["droq_utd2", "droq_utd3", "droq_utd9", "droq", "speq"] if s in systems]
     if len(sweep) > 2:
-        curves("env_steps", sweep, "Figure 4: DroQ UTD sweep against SPEQ", "figure4_droq_utd_sweep.png")
+        figure_sets.append(("env_steps", sweep, "Figure 4: DroQ UTD sweep against SPEQ", "figure4_droq_utd_sweep.png"))
     ablations = [
         s for s in ["sac", "speq", "speq_no_dropout", "speq_ensemble", "speq_policy_too", "speq_policy_only"] if s in systems
     ]
     if any(s.startswith("speq_") for s in ablations):
-        curves("env_steps", ablations, "Ablations", "ablations.png")
+        figure_sets.append(("env_steps", ablations, "Ablations", "ablations.png"))
+    for x_key, selected, title, filename in figure_sets:
+        x_label = minutes_axis if x_key == "minutes" else AXIS_LABELS[x_key]
+        curves(plt, main_rows, x_key, selected, title, figures / filename, x_label, budget=False)
+    if budget_rows:
+        budget_systems = sorted({r["system"] for r in budget_rows}, key=system_rank)
+        title = "Figure 3: all systems at SPEQ's gradient budget"
+        path = figures / "figure3_equal_budget.png"
+        curves(plt, budget_rows, "gradient_steps", budget_systems, title, path, AXIS_LABELS["gradient_steps"], budget=True)
 
 
 def load_phases(out: Path) -> dict[tuple[str, str, str], list[dict]]:
@@ -1148,7 +1176,8 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
                     )
 
 
-def main() -> None:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line: ``run``, ``report`` and ``status``."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="train and evaluate (skips finished runs)")
@@ -1215,6 +1244,11 @@ def main() -> None:
         metavar="DIR",
         help="write each run in progress's evaluations so far as DIR/<run>.csv (not into --out/runs: a run there is done)",
     )
+    return parser
+
+
+def main() -> None:
+    parser = build_parser()
     args = parser.parse_args()
     out = Path(args.out)
     if args.command == "status":
