@@ -191,7 +191,7 @@ def status(out: Path, export: Path | None = None) -> list[str]:
     so far as ``<export>/<name>.csv`` (and its settings as ``.json``), columns as a finished run's CSV.
     """
     lines = [
-        "| run | state | env steps | gradient steps | last score | minutes so far | resumed at |",
+        "| run | state | env steps | gradient steps | last score | wall minutes so far | resumed at |",
         "|---|---|---|---|---|---|---|",
     ]
     for name, state, evaluations, checkpoint in run_states(out):
