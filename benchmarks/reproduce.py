@@ -638,11 +638,17 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
         ("speq", "sac", "both"),
         ("speq", "droq", "against DroQ"),
     ]
+    # a tagged variant (--tag T) gets the same differences among its own systems: speq+T - sac+T, ...
+    tags = sorted({k[0].split("+", 1)[1] for k in final if "+" in k[0]})
+    pairs += [(f"{a}+{tag}", f"{b}+{tag}", f"{what} ({tag})") for tag in tags for a, b, what in pairs]
+    scores: dict[tuple[str, str], list[float]] = {}
+    for key, v in final.items():
+        scores.setdefault(key[:2], []).append(v["mean_return"])
     differences = []
     for e in envs:
         for a, b, what in pairs:
-            if (a, e) in runs and (b, e) in runs:
-                x, y = (np.array([v["mean_return"] for v in runs[(s, e)]]) for s in (a, b))
+            if scores.get((a, e)) and scores.get((b, e)):
+                x, y = np.array(scores[(a, e)]), np.array(scores[(b, e)])
                 single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
                 if single:  # a bootstrap over one run would hide that side's spread
                     interval = f"none: one seed of {' and '.join(single)}"

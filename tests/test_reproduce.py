@@ -319,6 +319,22 @@ def test_one_score_rule_sample_std_and_the_claim_against_droq(tmp_path: Path) ->
     assert (tmp_path / "figures" / "score_vs_minutes.png").stat().st_size > 10_000
 
 
+def test_a_tagged_variant_gets_the_differences_among_its_own_systems(tmp_path: Path) -> None:
+    # SPEQ and SAC on a tagged env variant (--env-set ... --tag nc) beside the plain runs: speq+nc - sac+nc
+    # is reported beside speq - sac, never speq+nc against the plain sac
+    final = {"speq": (200.0, 400.0), "sac": (100.0, 150.0), "speq+nc": (500.0, 700.0), "sac+nc": (50.0, 250.0)}
+    runs = {
+        (system, "A-v0", seed): [(100_000, 1_785_000 if "speq" in system else 285_000, score, 0)]
+        for system, scores in final.items()
+        for seed, score in enumerate(scores)
+    }
+    write_runs(tmp_path, runs)
+    table = harness("report", "--out", str(tmp_path)).stdout
+    assert "| A-v0 | both: speq - sac | 175.0 |" in table, table
+    assert "| A-v0 | both (nc): speq+nc - sac+nc | 450.0 | [250.0, 650.0] |" in table, table
+    assert "speq+nc - sac |" not in table and "speq - sac+nc" not in table, table
+
+
 def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
     # fixed N = 75,000 (10 phases) against a tagged N = 25,000; SAC and DroQ (20 critic updates per env step,
     # gradient steps far beyond UTD 1's) make no phases and stay out of the table
