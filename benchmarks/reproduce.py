@@ -44,10 +44,12 @@ import hashlib
 import itertools
 import json
 import os
+import platform
 import random
 import re
 import shutil
 import signal
+import subprocess
 import threading
 import time
 from collections.abc import Callable
@@ -159,7 +161,9 @@ def write_run(out: Path, result: dict[str, Any]) -> None:
     write_csv(tmp, FIELDS, result["rows"])
     if result["phase_rows"]:
         write_csv(out / "phases" / f"{result['name']}.csv", PHASE_FIELDS, result["phase_rows"])
-    path.with_suffix(".json").write_text(json.dumps(result["settings"], indent=1) + "\n")  # what the run ran with
+    # what the run ran with, and what made it (the code, the libraries, the paths its updates took)
+    recorded = {**result["settings"], "provenance": result.get("provenance", [])}
+    path.with_suffix(".json").write_text(json.dumps(recorded, indent=1) + "\n")
     os.replace(tmp, path)
 
 
@@ -207,11 +211,11 @@ def status(out: Path, export: Path | None = None) -> list[str]:
     return lines
 
 
-def save_checkpoint(checkpoint: Path, model: Any, state: dict[str, Any]) -> None:
+def save_checkpoint(checkpoint: Path, model: Any, state: dict[str, Any], eval_env: Any) -> None:
     """
     Everything a run needs to continue, in ``checkpoint``: the model with its optimizers, the replay buffer,
-    the RNG states and ``state`` (the rows so far, elapsed seconds, settings); the old one goes only once
-    the new one is in place.
+    the RNG states (the evaluation env's too: the evaluations go on as they would have) and ``state`` (the
+    rows so far, elapsed seconds, settings); the old one goes only once the new one is in place.
     """
     import torch as th
 
@@ -219,7 +223,9 @@ def save_checkpoint(checkpoint: Path, model: Any, state: dict[str, Any]) -> None
     tmp.mkdir(parents=True, exist_ok=True)
     model.save(tmp / "model.zip")
     model.save_replay_buffer(tmp / "replay_buffer.pkl")
-    th.save({"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}, tmp / "rng.pt")
+    rng = {"torch": th.get_rng_state(), "numpy": np.random.get_state(), "random": random.getstate()}
+    rng["eval_env"] = eval_env.unwrapped.np_random.bit_generator.state
+    th.save(rng, tmp / "rng.pt")
     (tmp / "state.json").write_text(json.dumps(state))
     old = checkpoint.with_name(checkpoint.name + ".old")
     if checkpoint.exists():
@@ -228,8 +234,11 @@ def save_checkpoint(checkpoint: Path, model: Any, state: dict[str, Any]) -> None
     shutil.rmtree(old, ignore_errors=True)
 
 
-def load_checkpoint(checkpoint: Path, model: Any, device: str) -> Any:
-    """The model of ``checkpoint`` (in place of ``model``, on its env) with its replay buffer, and the RNG states."""
+def load_checkpoint(checkpoint: Path, model: Any, device: str, eval_env: Any) -> Any:
+    """
+    The model of ``checkpoint`` (in place of ``model``, on its env) with its replay buffer, and the RNG states
+    (``eval_env``'s too, where the checkpoint has it: those made before it restart the evaluations from the seed).
+    """
     import torch as th
 
     model = type(model).load(checkpoint / "model.zip", env=model.get_env(), device=device)
@@ -238,7 +247,64 @@ def load_checkpoint(checkpoint: Path, model: Any, device: str) -> Any:
     th.set_rng_state(rng["torch"])
     np.random.set_state(rng["numpy"])
     random.setstate(rng["random"])
+    if "eval_env" in rng:
+        eval_env.unwrapped.np_random.bit_generator.state = rng["eval_env"]
     return model
+
+
+def git_state(root: Path) -> tuple[str, bool | None]:
+    """The commit of the repository at ``root`` and whether its code (``sb3_speq``, ``benchmarks``) differs from it."""
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+        changes = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--", "sb3_speq", "benchmarks"],
+            capture_output=True,
+            text=True,
+            check=True,
+        )
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown (not a git checkout)", None
+    return commit.stdout.strip(), bool(changes.stdout.strip())
+
+
+def cpu_name() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` knows."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def provenance(model: Any, at: int, threads: int) -> dict[str, Any]:
+    """
+    What made a run's numbers from env step ``at`` on (a run resumed under other code gets one entry per
+    stretch): the package's commit and whether its tree was dirty, the libraries, the machine, and for SPEQ's
+    engine the paths its updates take (:meth:`~sb3_speq.SPEQ.effective_paths`).
+    """
+    import stable_baselines3
+    import torch as th
+
+    import sb3_speq
+
+    commit, dirty = git_state(Path(sb3_speq.__file__).resolve().parents[1])
+    entry: dict[str, Any] = {
+        "from_env_steps": at,
+        "commit": commit,
+        "dirty": dirty,
+        "sb3_speq": sb3_speq.__version__,
+        "torch": th.__version__,
+        "stable_baselines3": stable_baselines3.__version__,
+        "device": str(model.device),
+        "threads": threads,
+        "cpu": cpu_name(),
+        "algorithm": type(model).__name__,
+    }
+    if hasattr(model, "effective_paths"):
+        entry.update(model.effective_paths())
+    return entry
 
 
 def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]:
@@ -276,6 +342,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     rows: list[dict] = []
     phase_rows: list[dict] = []
     resumed_at: list[int] = []
+    made_by: list[dict[str, Any]] = []
     elapsed = 0.0
     checkpoint = Path(args["out"]) / "checkpoints" / name
     if not checkpoint.exists() and checkpoint.with_name(name + ".old").exists():  # stopped while replacing it
@@ -286,9 +353,12 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         changed = settings_changed(state.get("settings", recorded), recorded)
         if changed:  # checked before any run for local checkpoints; a Ray node's are checked here
             raise ValueError(f"{name}: the checkpoint {checkpoint} was made with other settings (recorded, now): {changed}")
-        model = load_checkpoint(checkpoint, model, args["device"])
+        model = load_checkpoint(checkpoint, model, args["device"], eval_env)
         rows, phase_rows, elapsed = state["rows"], state["phase_rows"], state["elapsed"]
         resumed_at = [*state["resumed_at"], model.num_timesteps]
+        made_by = state.get("provenance", [])
+    made_by.append(provenance(model, model.num_timesteps, args["threads"]))
+    phase_compiled: set[bool] = set()  # whether this stretch's phases ran compiled (a compilation can fail)
     start = time.perf_counter() - elapsed
     if args.get("checkpoint"):
         checkpoint_on_signal()
@@ -318,6 +388,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         """Evaluates the model as each phase left it, and keeps the phase's diagnostics."""
 
         def on_phase_end(self, stats: PhaseStats) -> None:
+            phase_compiled.add(stats.compiled)
             before = rows[-1]["mean_return"] if rows and rows[-1]["env_steps"] == model.num_timesteps else float("nan")
             evaluate()
             phase_rows.append(
@@ -345,7 +416,13 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
                 CHECKPOINT_NOW["asked"] = False
                 seconds = time.perf_counter() - start
                 state = {"rows": rows, "phase_rows": phase_rows, "elapsed": seconds, "resumed_at": resumed_at}
-                save_checkpoint(checkpoint, model, {**state, "settings": recorded})
+                save_checkpoint(checkpoint, model, {**state, "settings": recorded, "provenance": stretches()}, eval_env)
+
+    def stretches() -> list[dict[str, Any]]:
+        """The provenance so far, this stretch's with the paths its updates really took."""
+        paths = model.effective_paths() if hasattr(model, "effective_paths") else {}
+        now = {**made_by[-1], **paths, "phases_compiled": sorted(phase_compiled)} if paths else made_by[-1]
+        return [*made_by[:-1], now]
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
     callbacks: list[BaseCallback] = [Evaluate()]
@@ -359,7 +436,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         model_gradient_count(model).total,
     ):
         evaluate()
-    return {"name": name, "rows": rows, "phase_rows": phase_rows, "settings": recorded}
+    return {"name": name, "rows": rows, "phase_rows": phase_rows, "settings": recorded, "provenance": stretches()}
 
 
 def ray_node_dir(out: str) -> Path:
@@ -865,6 +942,7 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     lines += phase_table(out)
     lines += phase_variant_table(final)
     lines += sawtooth_table(main_rows, out)
+    lines += provenance_table(out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
@@ -894,6 +972,43 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
         title = "Figure 3: all systems at SPEQ's gradient budget"
         path = figures / "figure3_equal_budget.png"
         curves(plt, budget_rows, "gradient_steps", budget_systems, title, path, AXIS_LABELS["gradient_steps"], budget=True)
+
+
+def provenance_table(out: Path) -> list[str]:
+    """
+    The commits the runs under ``out`` come from (each stretch of a resumed run counts), and the runs that
+    recorded none: those were made before runs recorded their provenance, before the dropout-mask fix.
+    """
+    by_commit: dict[str, list[str]] = {}
+    for path in sorted((out / "runs").glob("*.json")):
+        if not path.with_suffix(".csv").exists():
+            continue
+        stretches = json.loads(path.read_text()).get("provenance", [])
+        if not stretches:
+            by_commit.setdefault("not recorded", []).append(path.stem)
+        for entry in stretches:
+            dirty = {True: ", dirty tree", False: "", None: ""}[entry.get("dirty")]
+            paths = f"; phases {entry['phase_path']}" if "phase_path" in entry else ""
+            paths += f", online compiled: {entry['online_compile']}" if "online_compile" in entry else ""
+            key = f"{entry['commit'][:12]}{dirty} (torch {entry['torch']}{paths})"
+            by_commit.setdefault(key, []).append(f"{path.stem} from {entry['from_env_steps']:,}")
+    without_json = [p.stem for p in sorted((out / "runs").glob("*.csv")) if not p.with_suffix(".json").exists()]
+    if without_json:
+        by_commit.setdefault("not recorded", []).extend(without_json)
+    if not by_commit:
+        return []
+    lines = [
+        "",
+        "What made the runs (each stretch of a resumed run from its env step on). 'not recorded': made before runs "
+        "recorded their commit, so before the dropout-mask fix, which changes SPEQ's phases and the "
+        "compiled online loss of DroQ, RedQ and SMR wherever two hidden layers have the same width:",
+        "",
+        "| commit | runs |",
+        "|---|---|",
+    ]
+    for key, names in sorted(by_commit.items(), key=lambda kv: (kv[0] == "not recorded", kv[0])):
+        lines.append(f"| {key} | {len(names)}: {', '.join(names)} |")
+    return lines
 
 
 def load_phases(out: Path) -> dict[tuple[str, str, str], list[dict]]:
@@ -1139,7 +1254,7 @@ def settings_changed(recorded: dict[str, Any], wanted: dict[str, Any]) -> dict[s
                 return text
         return text
 
-    keys = [*wanted, *(k for k in recorded if k not in wanted)]
+    keys = [*wanted, *(k for k in recorded if k not in wanted and k != "provenance")]
     return {k: (recorded.get(k), wanted.get(k)) for k in keys if value(k, recorded) != value(k, wanted)}
 
 

@@ -137,6 +137,50 @@ def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> Non
     assert [int(r["env_steps"]) for r in run] == [50, 100, 100, 150, 200, 200, 250, 300, 300, 300]
     assert not state.parent.exists()  # a finished run leaves no checkpoint behind
 
+    # what made the run, one entry per stretch: the commit, the libraries, the paths its updates took
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, check=True)
+    made_by = json.loads(csv_path.with_suffix(".json").read_text())["provenance"]
+    assert [entry["from_env_steps"] for entry in made_by] == [0, checkpointed]
+    for entry in made_by:
+        assert entry["commit"] == head.stdout.strip() and isinstance(entry["dirty"], bool)
+        assert entry["torch"] == torch_version() and entry["algorithm"] == "SPEQ"
+        assert entry["phase_path"] == "fast" and entry["phase_compile"] is False  # N = 750 < 10,000
+        assert entry["online_compile"] is False and entry["dropout_method"] == "sparse"
+    assert made_by[-1]["phases_compiled"] == [False]
+    table = harness("report", "--out", str(tmp_path)).stdout
+    assert f"| {head.stdout.strip()[:12]}" in table and "speq+small__Pendulum-v1__0 from 0" in table
+
+
+def torch_version() -> str:
+    import torch
+
+    return torch.__version__
+
+
+def test_a_checkpoint_keeps_the_evaluation_envs_random_state(tmp_path: Path) -> None:
+    """After a resume the evaluation episodes start where the uninterrupted run's would, not from the seed."""
+    import gymnasium as gym
+
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import reproduce
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    from sb3_speq import SPEQ
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, learning_starts=10, seed=0)
+    model.learn(20)
+    eval_env = gym.make("Pendulum-v1")
+    eval_env.reset(seed=0)
+    for _ in range(3):  # evaluations so far
+        eval_env.reset()
+    reproduce.save_checkpoint(tmp_path / "ckpt", model, {"rows": []}, eval_env)
+    expected = eval_env.reset()[0]
+    fresh = gym.make("Pendulum-v1")
+    fresh.reset(seed=0)  # as train_run makes it again before a resume
+    reproduce.load_checkpoint(tmp_path / "ckpt", model, "cpu", fresh)
+    np.testing.assert_array_equal(fresh.reset()[0], expected)
+
 
 @pytest.mark.skipif(not hasattr(signal, "SIGUSR1"), reason="no SIGUSR1 on this platform")
 def test_sigusr1_checkpoints_between_evaluations_and_the_run_trains_on(tmp_path: Path) -> None:

@@ -70,8 +70,9 @@ class MaskSampler:
     :param p: drop probability, in [0, 1)
     :param method: ``"sparse"`` (:func:`dropped_positions`), ``"torch"`` (a Bernoulli draw per element) or
         ``"auto"``: sparse on CPU for ``p <= SPARSE_MAX_RATE``, torch otherwise (on CUDA it needs no host sync)
-    :param reuse: rewrite one buffer per shape where the dropped positions change, not a new mask per draw
-        (for a caller done with each mask before the next draw, as a phase update)
+    :param reuse: rewrite one buffer per ``slot`` where the dropped positions change, not a new mask per draw
+        (for a caller done with each slot's mask before that slot's next draw, as a phase update: one slot per
+        hidden layer, so that two layers of one forward pass never share a buffer)
     """
 
     def __init__(self, p: float, method: str = "auto", reuse: bool = False):
@@ -80,14 +81,17 @@ class MaskSampler:
         self.reuse = reuse
         self.scale = 1.0 / (1.0 - p)
         self._pools: dict[tuple[int, th.device], PositionPool] = {}
-        self._buffers: dict[tuple[tuple[int, ...], th.device, th.dtype], tuple[th.Tensor, th.Tensor | None]] = {}
+        self._buffers: dict[tuple[int, tuple[int, ...], th.device, th.dtype], tuple[th.Tensor, th.Tensor]] = {}
 
     def sparse(self, device: th.device) -> bool:
         """Whether masks on ``device`` are drawn as geometric positions."""
         return self.method == "sparse" or (self.method == "auto" and device.type == "cpu" and self.p <= SPARSE_MAX_RATE)
 
-    def draw(self, shape: tuple[int, ...], device: th.device, dtype: th.dtype = th.float32) -> th.Tensor:
-        """A new mask of ``shape`` (int64 positions are drawn on ``device``)."""
+    def draw(self, shape: tuple[int, ...], device: th.device, dtype: th.dtype = th.float32, slot: int = 0) -> th.Tensor:
+        """
+        A new mask of ``shape`` (int64 positions are drawn on ``device``); with ``reuse``, written into the buffer
+        of ``slot``, which the previous draw for that slot returned (a mask of another slot is never touched).
+        """
         if not self.sparse(device):
             return th.empty(shape, device=device, dtype=dtype).bernoulli_(1.0 - self.p).mul_(self.scale)
         numel = math.prod(shape)
@@ -95,10 +99,10 @@ class MaskSampler:
         if pool is None:
             pool = self._pools[(numel, device)] = PositionPool(numel, self.p, device)
         positions = pool.next()
-        key = (shape, device, dtype)
+        key = (slot, shape, device, dtype)
         if self.reuse and key in self._buffers:
             mask, previous = self._buffers[key]
-            mask.view(-1).index_fill_(0, previous, self.scale)  # type: ignore[arg-type]
+            mask.view(-1).index_fill_(0, previous, self.scale)
         else:
             mask = th.full(shape, self.scale, device=device, dtype=dtype)
         mask.view(-1).index_fill_(0, positions, 0.0)

@@ -108,7 +108,9 @@ class DropoutEnsembleCritic(BaseModel):
                 self._sampler = MaskSampler(self.dropout_rate, self.dropout_method)
             sampler = self._sampler
         weight = self.weights[0]
-        return [sampler.draw((self.n_critics, batch, w.shape[-1]), weight.device, weight.dtype) for w in self.weights[:-1]]
+        # one slot per layer: each hidden layer draws its own mask, also from a sampler that reuses buffers
+        shapes = [(self.n_critics, batch, w.shape[-1]) for w in self.weights[:-1]]
+        return [sampler.draw(shape, weight.device, weight.dtype, slot=idx) for idx, shape in enumerate(shapes)]
 
     def q_values(self, qvalue_input: th.Tensor) -> th.Tensor:
         """``(n_critics, batch, 1)`` Q-values of ``(batch, features + actions)`` inputs, with fresh masks in training mode."""

@@ -15,15 +15,23 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFreq
 from stable_baselines3.common.utils import configure_logger, polyak_update
 from stable_baselines3.common.vec_env import VecEnv
 
+from sb3_speq.common.dropout import MaskSampler
 from sb3_speq.speq import losses
 from sb3_speq.speq.callbacks import StabilizationCallback, find_callbacks
 from sb3_speq.speq.checks import check_number, check_settings, init_arguments
 from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.fast_phase import ONLINE_COMPILE_MIN_UPDATES, RowCriticLoss, row_loss_unsupported, transition_rows
+from sb3_speq.speq.fast_phase import (
+    COMPILE_MIN_UPDATES,
+    ONLINE_COMPILE_MIN_UPDATES,
+    RowCriticLoss,
+    fast_path_unsupported,
+    row_loss_unsupported,
+    transition_rows,
+)
 from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_step, target_subset, td_target
 from sb3_speq.speq.phase import Phase, PhaseStats
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
@@ -248,6 +256,34 @@ class SPEQ(SAC):
             return th.exp(self.log_ent_coef.detach())
         return self.ent_coef_tensor
 
+    def effective_paths(self) -> dict[str, Any]:
+        """
+        Which code paths this model's updates take under its current settings (what a run records beside its
+        results): ``phase_path`` ``"fast"`` or ``"reference"`` (``phase_fallback``: why, when ``"fast"`` was asked
+        for), ``phase_compile`` (for phases of N updates), ``online_compile`` (``True`` once the compiled online
+        loss ran; ``False`` after a failed compilation) and ``dropout_method`` (``"sparse"``, ``"torch"`` or
+        ``"none"``).
+        """
+        fallback = fast_path_unsupported(self) if self.stabilization_impl == "fast" else None
+        compile_setting = self.stabilization_compile
+        auto = self.device.type == "cpu" and self.stabilization_steps >= COMPILE_MIN_UPDATES
+        row_loss = self._row_loss
+        if row_loss is not None:
+            online = row_loss.compiled
+        else:
+            # gradient_steps=-1: as many updates as env steps in the rollout (SB3)
+            rollout = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else 1
+            per_rollout = self.gradient_steps if self.gradient_steps > 0 else rollout * self.n_envs
+            online = self._online_compile_wanted(per_rollout) and row_loss_unsupported(self) is None
+        sampler = MaskSampler(self.policy.dropout_rate, self.policy.dropout_method)
+        return {
+            "phase_path": "fast" if self.stabilization_impl == "fast" and fallback is None else "reference",
+            "phase_fallback": fallback,
+            "phase_compile": compile_setting is True or (compile_setting == "auto" and auto),
+            "online_compile": bool(online),
+            "dropout_method": "none" if sampler.p == 0.0 else ("sparse" if sampler.sparse(self.device) else "torch"),
+        }
+
     def _record_counters(self) -> None:
         self.logger.record("train/total_gradient_steps", self.total_gradient_steps)
         for key in COUNTERS:
@@ -290,9 +326,7 @@ class SPEQ(SAC):
 
     def _online_row_loss(self, gradient_steps: int) -> RowCriticLoss | None:
         """The compiled online critic loss if ``online_compile`` asks for it (made once), else ``None``."""
-        wanted = self.online_compile
-        if wanted == "auto":
-            wanted = self.device.type == "cpu" and gradient_steps * self.sample_reuse >= ONLINE_COMPILE_MIN_UPDATES
+        wanted = self._online_compile_wanted(gradient_steps)
         if not wanted or self._row_loss is not None:
             return self._row_loss if wanted else None
         reason = row_loss_unsupported(self)
@@ -302,6 +336,12 @@ class SPEQ(SAC):
             return None
         self._row_loss = RowCriticLoss(self, compile=True)
         return self._row_loss
+
+    def _online_compile_wanted(self, gradient_steps: int) -> bool:
+        """Whether ``online_compile`` asks for the compiled online loss in a rollout of ``gradient_steps`` updates."""
+        if self.online_compile == "auto":
+            return self.device.type == "cpu" and gradient_steps * self.sample_reuse >= ONLINE_COMPILE_MIN_UPDATES
+        return bool(self.online_compile)
 
     def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
         """
