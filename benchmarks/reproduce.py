@@ -436,6 +436,9 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
         model_gradient_count(model).total,
     ):
         evaluate()
+    if args.get("save_model"):  # the final model, to watch or evaluate again (kept out of git: it is large)
+        Path(args["save_model"]).mkdir(parents=True, exist_ok=True)
+        model.save(Path(args["save_model"]) / f"{name}.zip")
     return {"name": name, "rows": rows, "phase_rows": phase_rows, "settings": recorded, "provenance": stretches()}
 
 
@@ -1338,6 +1341,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="gym.make arguments for training and evaluation (e.g. include_cfrc_ext_in_observation=False); needs --tag",
     )
     run.add_argument("--tag", default="", help="names the --set / --env-set variant: its runs are <system>+<tag>")
+    run.add_argument(
+        "--save-model",
+        default=None,
+        metavar="DIR",
+        help="save each run's final model as DIR/<run>.zip (SB3's save: load it with SPEQ.load or SAC.load)",
+    )
     run.add_argument("--out", default="benchmarks/results/reproduce")
     run.add_argument(
         "--ray",

@@ -88,8 +88,24 @@ def test_a_variant_of_an_environment(tmp_path: Path) -> None:
     # --env-set reaches gym.make for evaluation (and training): 50-step Pendulum episodes can lose
     # at most 50 x 16.3 = 815, where an untrained policy's 200-step episodes lose about 1,200
     out = ["--out", str(tmp_path), "--threads", "1"]
-    harness("run", "--systems", "sac", "--env-set", "max_episode_steps=50", "--tag", "short", *COMMON, *out)
+    models = tmp_path / "models"
+    harness(
+        "run",
+        "--systems",
+        "sac",
+        "--env-set",
+        "max_episode_steps=50",
+        "--tag",
+        "short",
+        *COMMON,
+        *out,
+        "--save-model",
+        str(models),
+    )
     run = rows(tmp_path / "runs" / "sac+short__Pendulum-v1__0.csv")
+    from stable_baselines3 import SAC
+
+    assert SAC.load(models / "sac+short__Pendulum-v1__0.zip").num_timesteps == 200  # --save-model: the final model
     assert all(-816 < float(r["mean_return"]) < 0 for r in run), [r["mean_return"] for r in run]
     recorded = json.loads((tmp_path / "runs" / "sac+short__Pendulum-v1__0.json").read_text())
     assert recorded["env_kwargs"] == "[('max_episode_steps', 50)]"
