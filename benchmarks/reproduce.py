@@ -988,30 +988,45 @@ def provenance_table(out: Path) -> list[str]:
             continue
         stretches = json.loads(path.read_text()).get("provenance", [])
         if not stretches:
-            by_commit.setdefault("not recorded", []).append(path.stem)
+            by_commit.setdefault(unrecorded(path.stem), []).append(path.stem)
         for entry in stretches:
             dirty = {True: ", dirty tree", False: "", None: ""}[entry.get("dirty")]
             paths = f"; phases {entry['phase_path']}" if "phase_path" in entry else ""
             paths += f", online compiled: {entry['online_compile']}" if "online_compile" in entry else ""
             key = f"{entry['commit'][:12]}{dirty} (torch {entry['torch']}{paths})"
             by_commit.setdefault(key, []).append(f"{path.stem} from {entry['from_env_steps']:,}")
-    without_json = [p.stem for p in sorted((out / "runs").glob("*.csv")) if not p.with_suffix(".json").exists()]
-    if without_json:
-        by_commit.setdefault("not recorded", []).extend(without_json)
+    for path in sorted((out / "runs").glob("*.csv")):
+        if not path.with_suffix(".json").exists():
+            by_commit.setdefault(unrecorded(path.stem), []).append(path.stem)
     if not by_commit:
         return []
     lines = [
         "",
         "What made the runs (each stretch of a resumed run from its env step on). 'not recorded': made before runs "
-        "recorded their commit, so before the dropout-mask fix, which changes SPEQ's phases and the "
-        "compiled online loss of DroQ, RedQ and SMR wherever two hidden layers have the same width:",
+        "recorded their commit, so before the dropout-mask fix, which changes SPEQ's phases and the compiled "
+        "online loss of DroQ wherever dropout is on and two hidden layers have the same width (by the run's preset):",
         "",
         "| commit | runs |",
         "|---|---|",
     ]
-    for key, names in sorted(by_commit.items(), key=lambda kv: (kv[0] == "not recorded", kv[0])):
+    for key, names in sorted(by_commit.items(), key=lambda kv: (kv[0].startswith("not recorded"), kv[0])):
         lines.append(f"| {key} | {len(names)}: {', '.join(names)} |")
     return lines
+
+
+def unrecorded(name: str) -> str:
+    """The provenance row of a run made before runs recorded one: whether the dropout-mask fix can change it."""
+    from sb3_speq.presets import PRESETS
+
+    spec = PRESETS.get(name.split("__")[0].split("+")[0])
+    if spec is None:
+        return "not recorded (a system this version has no preset for)"
+    kwargs, dropout = spec.kwargs, spec.policy_kwargs.get("dropout_rate", 1.0 if spec.env_dropout else 0.01)
+    phases = kwargs.get("stabilization_freq", 1) != 0
+    compiled_online = int(kwargs.get("gradient_steps", 1)) * int(kwargs.get("sample_reuse", 1)) > 1
+    if spec.algo == "speq" and dropout > 0 and (phases or compiled_online):
+        return "not recorded: made before the mask fix, which changes it"
+    return "not recorded: untouched by the mask fix (no phases, no compiled online loss, or no dropout)"
 
 
 def load_phases(out: Path) -> dict[tuple[str, str, str], list[dict]]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from sb3_speq import SPEQ
 from sb3_speq.presets import PRESETS, Preset, dry_count, make_model, model_gradient_count
 from sb3_speq.speq.early_stopping import EarlyStopping
 
@@ -49,3 +50,24 @@ def test_speq_converged_is_the_setting_the_offline_study_chose() -> None:
     chosen = EarlyStopping(metric="converged", tolerance=0.01, patience=2_000, check_freq=1_000, lag=10_000)
     assert model.early_stopping == chosen
     assert model.stabilization_steps == 75_000  # N stays the paper's, as the maximum
+
+
+def test_effective_paths_say_which_updates_a_preset_takes() -> None:
+    """What a run records beside its CSV: DroQ's online loss is compiled on CPU, SPEQ's (UTD 1) is not."""
+    droq = make_model("droq", "Pendulum-v1", policy_kwargs={"net_arch": [8]})
+    speq = make_model("speq", "Pendulum-v1", policy_kwargs={"net_arch": [8]})
+    plain = make_model(
+        "speq", "Pendulum-v1", policy_kwargs={"net_arch": [8], "dropout_rate": 0.0}, stabilization_impl="reference"
+    )
+    assert isinstance(droq, SPEQ) and isinstance(speq, SPEQ) and isinstance(plain, SPEQ)
+    assert droq.effective_paths()["online_compile"] is True and speq.effective_paths()["online_compile"] is False
+    assert speq.effective_paths() == {
+        "phase_path": "fast",
+        "phase_fallback": None,
+        "phase_compile": True,  # N = 75,000 on CPU
+        "online_compile": False,
+        "dropout_method": "sparse",
+    }
+    assert plain.effective_paths()["phase_path"] == "reference" and plain.effective_paths()["dropout_method"] == "none"
+    sde = make_model("speq", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, use_sde=True)
+    assert isinstance(sde, SPEQ) and sde.effective_paths()["phase_fallback"] == "use_sde=True"
