@@ -1,5 +1,6 @@
 """
-Minutes per 100k and 300k env steps of SB3 SAC, the no-phase control, SPEQ and DroQ, measured alike:
+Minutes per 100k and 300k env steps of SB3 SAC, the no-phase control, SPEQ and DroQ (and, asked for,
+sb3-contrib's CrossQ: ``--systems crossq crossq_small``), measured alike:
 one process, one machine, the same threads, each system alone, the presets' settings (the YAML's).
 
     python benchmarks/end_to_end.py --envs Hopper-v5 Walker2d-v5 Ant-v5 Humanoid-v5 --threads 1 \\
@@ -45,6 +46,8 @@ from sb3_speq.speq.phase import PhaseStats
 from sb3_speq.speq.schedule import phases_due
 
 SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
+#: what ``--systems`` takes: the four above (the default) and sb3-contrib's CrossQ at its width and at SAC's
+CHOICES = [*SYSTEMS, "crossq", "crossq_small"]
 #: the paper's schedule, which the minutes are scaled to
 RANDOM_STEPS, FREQ, N_UPDATES = 5_000, 10_000, 75_000
 
@@ -123,7 +126,7 @@ def machine() -> str:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--envs", nargs="+", default=["Hopper-v5"])
-    parser.add_argument("--systems", nargs="+", default=SYSTEMS, choices=SYSTEMS)
+    parser.add_argument("--systems", nargs="+", default=SYSTEMS, choices=CHOICES)
     parser.add_argument("--random-steps", type=int, default=500)
     parser.add_argument("--online-steps", type=int, default=500)
     parser.add_argument("--phase-updates", type=int, default=3_000)

@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import numpy as np
+from external_anchors import DRAWN, anchor_table, draw_bands, load_anchors
 
 #: what the harness sets itself, so that --set cannot
 HARNESS_KEYS = {
@@ -69,7 +70,19 @@ HARNESS_KEYS = {
     "preset": "--systems",
 }
 #: the paper's order of systems in tables and legends
-ORDER = ["sac", "speq_no_phases", "smr_sac", "droq", "redq", "smr_redq", "speq", "speq_adaptive", "speq_converged"]
+ORDER = [
+    "sac",
+    "speq_no_phases",
+    "smr_sac",
+    "droq",
+    "redq",
+    "smr_redq",
+    "crossq_small",
+    "crossq",
+    "speq",
+    "speq_adaptive",
+    "speq_converged",
+]
 FIELDS = [
     "system",
     "env",
@@ -284,6 +297,7 @@ def provenance(model: Any, at: int, threads: int) -> dict[str, Any]:
     stretch): the package's commit and whether its tree was dirty, the libraries, the machine, and for SPEQ's
     engine the paths its updates take (:meth:`~sb3_speq.SPEQ.effective_paths`).
     """
+    import sb3_contrib
     import stable_baselines3
     import torch as th
 
@@ -297,6 +311,7 @@ def provenance(model: Any, at: int, threads: int) -> dict[str, Any]:
         "sb3_speq": sb3_speq.__version__,
         "torch": th.__version__,
         "stable_baselines3": stable_baselines3.__version__,
+        "sb3_contrib": sb3_contrib.__version__,
         "device": str(model.device),
         "threads": threads,
         "cpu": cpu_name(),
@@ -894,7 +909,7 @@ def curves(
     print(f"wrote {path}")
 
 
-def report(out: Path, minutes_path: Path | None = None) -> None:
+def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -945,13 +960,16 @@ def report(out: Path, minutes_path: Path | None = None) -> None:
     lines += phase_table(out)
     lines += phase_variant_table(final)
     lines += sawtooth_table(main_rows, out)
+    anchors = load_anchors(anchors_path) if anchors_path is not None else None
+    if anchors is not None:
+        lines += anchor_table(anchors, final, max(r["env_steps"] for r in main_rows))
     lines += provenance_table(out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
 
     minutes_axis = AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)"
-    overview(rows, out, plt, minutes_label=minutes_axis)
+    overview(rows, out, plt, minutes_label=minutes_axis, anchors=anchors)
     # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
     main_systems = [s for s in systems if s.split("+")[0] in ORDER]
     figure_sets = [
@@ -1113,11 +1131,12 @@ def _label(system: str, budget_of: str) -> str:
     return f"{system} (stopped at {budget_of}'s gradient budget)" if budget_of else system
 
 
-def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # type: ignore[no-untyped-def]
+def overview(rows: list[dict], out: Path, plt, minutes_label: str, anchors: list[dict] | None = None) -> None:  # type: ignore[no-untyped-def]
     """
     One figure per environment: score against env steps, gradient steps and minutes for every system,
-    budget-limited runs included, mean over seeds with a +-1 sample std band; and, where SPEQ runs
-    wrote per-phase CSVs, the Q-bias and the return right before and after each phase.
+    budget-limited runs included, mean over seeds with a +-1 sample std band (with ``anchors``, the archive's
+    curves on the env-steps panel, dashed); and, where SPEQ runs wrote per-phase CSVs, the Q-bias and the
+    return right before and after each phase.
     """
     figures = out / "figures"
     x_keys = ("env_steps", "gradient_steps", "minutes")
@@ -1142,18 +1161,21 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str) -> None:  # t
                 if len(runs) > 1:
                     std = y.std(0, ddof=1)[keep]
                     ax.fill_between(x[keep], mean - std, mean + std, color=f"C{i}", alpha=0.2)
+        if anchors is not None:
+            draw_bands(axes[0], anchors, env, max(r["env_steps"] for r in rows if r["env"] == env))
         for ax, x_key in zip(axes, x_keys):
             ax.set_xlabel(minutes_label if x_key == "minutes" else AXIS_LABELS[x_key])
             ax.set_ylabel(AXIS_LABELS["mean_return"])
             ax.grid(alpha=0.3)
         axes[1].set_xscale("log")
         # below the panels, so that no point (Ant's 5k one, say) is hidden
-        fig.legend(loc="lower center", ncol=min(len(order), 3), fontsize=8, frameon=False)
+        entries = len(order) + (len(DRAWN) if anchors is not None else 0)
+        fig.legend(loc="lower center", ncol=min(entries, 3), fontsize=8, frameon=False)
         scale = sorted({r["scale"] for r in rows if r["env"] == env})
         several = any(len(seeds) > 1 for seeds in groups.values())
         bands = "line: mean over seeds, band: +-1 sample std" if several else "one seed each, no band"
         fig.suptitle(f"{env}, scale {', '.join(map(str, scale))}: {bands}")
-        fig.tight_layout(rect=(0, 0.06 + 0.03 * ((len(order) - 1) // 3), 1, 1))
+        fig.tight_layout(rect=(0, 0.06 + 0.03 * ((entries - 1) // 3), 1, 1))
         fig.savefig(figures / f"overview_{env}.png", dpi=110)
         plt.close(fig)
         print(f"wrote {figures / f'overview_{env}.png'}")
@@ -1374,6 +1396,13 @@ def build_parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="Table 1, figures and aggregate metrics from finished runs")
     rep.add_argument("--out", default="benchmarks/results/reproduce")
     rep.add_argument(
+        "--anchors",
+        type=Path,
+        default=None,
+        help="published curves of other code (benchmarks/anchors/simbav2_archive_v4_300k.csv): reference bands in the "
+        "per-env figures and a reference table",
+    )
+    rep.add_argument(
         "--minutes",
         type=Path,
         default=None,
@@ -1404,7 +1433,9 @@ def main() -> None:
     if args.command == "report":
         if args.minutes is not None and not args.minutes.is_file():
             parser.error(f"--minutes: no file {args.minutes} (benchmarks/end_to_end.py writes minutes.json)")
-        report(out, args.minutes)
+        if args.anchors is not None and not args.anchors.is_file():
+            parser.error(f"--anchors: no file {args.anchors}")
+        report(out, args.minutes, args.anchors)
         return
     counts = {
         "--steps": args.steps,

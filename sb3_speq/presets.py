@@ -1,4 +1,7 @@
-"""Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's), and the gradient steps it makes."""
+"""
+Every system of the paper as a configuration of one engine (SB3's SAC, or SPEQ's), sb3-contrib's CrossQ as the
+rival an SB3 user already has, and the gradient steps each makes.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +9,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from sb3_contrib import CrossQ
 from stable_baselines3 import SAC
 from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
@@ -24,6 +29,9 @@ ENV_SETTINGS: dict[str, dict[str, float]] = {
     "Humanoid-v5": {"target_entropy": -2.0, "dropout_rate": 1e-1},
 }
 
+#: the class each preset's ``algo`` names: every system runs through its own maintained code
+ENGINES: dict[str, type[OffPolicyAlgorithm]] = {"sac": SAC, "crossq": CrossQ, "speq": SPEQ}
+
 #: RedQ's reference code: an ensemble of 10 plain critics, target minimum over a random subset of 2
 _REDQ = {"n_critics": 10, "dropout_rate": 0.0, "layer_norm": False}
 _PLAIN = {"dropout_rate": 0.0, "layer_norm": False}
@@ -33,8 +41,8 @@ _NO_PHASES = {"stabilization_freq": 0}
 @dataclass(frozen=True)
 class Preset:
     """
-    One system of the paper: ``algo`` ``"sac"`` (SB3's SAC) or ``"speq"`` (this engine), its constructor
-    ``kwargs`` and ``policy_kwargs``, whether it takes ``ENV_SETTINGS``' dropout rate and target entropy, an
+    One system: ``algo`` a key of :data:`ENGINES` (SB3's SAC, sb3-contrib's CrossQ or this engine), its
+    constructor ``kwargs`` and ``policy_kwargs``, whether it takes ``ENV_SETTINGS``' dropout rate and target entropy, an
     ``exploration_noise`` for ``exploration="mean"``, and ``early_stopping``'s fields (its update counts at scale 1).
     """
 
@@ -90,6 +98,21 @@ PRESETS: dict[str, Preset] = {
             _REDQ,
             env_target_entropy=False,
             exploration_noise=0.1,
+        ),
+        # sb3-contrib's CrossQ with the library's defaults (critic [1024, 1024], actor [256, 256], lr 1e-3, Adam
+        # betas (0.5, 0.999), policy delay 3, BatchRenorm, target entropy -|A|), but the harness's 5,000 random steps
+        Preset(
+            "crossq",
+            "CrossQ (sb3-contrib's defaults): BatchRenorm critics, no targets, UTD 1",
+            "crossq",
+            env_target_entropy=False,
+        ),
+        Preset(
+            "crossq_small",
+            "CrossQ with critics [256, 256], at SAC's width",
+            "crossq",
+            policy_kwargs={"net_arch": {"pi": [256, 256], "qf": [256, 256]}},
+            env_target_entropy=False,
         ),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
         Preset(
@@ -155,10 +178,12 @@ def _scaled_stopping(settings: dict[str, Any], scale: float) -> dict[str, Any]:
     return scaled
 
 
-def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any) -> SAC:
+def make_model(
+    preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any
+) -> OffPolicyAlgorithm:
     """
-    A preset's SB3 ``SAC`` or ``SPEQ`` with the paper's settings (5,000 random steps, F = 10k, N = 75k, the env's
-    target entropy and dropout rate).
+    A preset's SB3 ``SAC``, sb3-contrib's ``CrossQ`` or ``SPEQ`` with the paper's settings (5,000 random steps,
+    F = 10k, N = 75k, the env's target entropy and dropout rate).
 
     :param preset: a key of :data:`PRESETS`
     :param env: the environment or its id
@@ -190,9 +215,7 @@ def make_model(preset: str, env: GymEnv | str, env_id: str | None = None, scale:
     if policy_kwargs and isinstance(overrides.get("policy_kwargs", {}), dict):
         kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
     kwargs.update(overrides)
-    if spec.algo == "sac":
-        return SAC("MlpPolicy", env, **kwargs)
-    model = SPEQ("MlpPolicy", env, **kwargs)
+    model = ENGINES[spec.algo]("MlpPolicy", env, **kwargs)
     if spec.exploration_noise is not None and model.action_noise is None:
         dim = get_action_dim(model.action_space)
         model.action_noise = NormalActionNoise(np.zeros(dim), spec.exploration_noise * np.ones(dim))
@@ -223,7 +246,7 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     n_critics = int(spec.policy_kwargs.get("n_critics", 2))
     online_steps = max(env_steps - learning_starts, 0)
     critic_online = online_steps * int(kw.get("gradient_steps", 1)) * int(kw.get("sample_reuse", 1))
-    actor = critic_online // int(kw.get("policy_delay", 1))
+    actor = critic_online // int(kw.get("policy_delay", 3 if spec.algo == "crossq" else 1))
     critic_phase = 0
     if spec.algo == "speq":
         defaults = scaled_defaults("speq", scale)
@@ -236,8 +259,13 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     return GradientCount(critic_online + critic_phase, actor, n_critics)
 
 
-def model_gradient_count(model: SAC) -> GradientCount:
-    """The updates a trained model really made (SB3's SAC: one critic and one actor update per step)."""
+def model_gradient_count(model: OffPolicyAlgorithm) -> GradientCount:
+    """
+    The updates a trained model really made (SB3's SAC: one critic and one actor update per step; CrossQ: an
+    actor update every ``policy_delay`` critic updates).
+    """
     if isinstance(model, SPEQ):
         return GradientCount(model.critic_updates, model.actor_updates, model.critic.n_critics)
+    if isinstance(model, CrossQ):
+        return GradientCount(model._n_updates, model._n_updates // model.policy_delay, model.critic.n_critics)
     return GradientCount(model._n_updates, model._n_updates, 2)

@@ -113,6 +113,16 @@ def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Pa
     assert abs(droq["minutes_100k"] - expected) < 1e-9
 
 
+def test_end_to_end_times_crossq_through_sb3_contribs_class(tmp_path: Path) -> None:
+    args = ["--envs", "Pendulum-v1", "--random-steps", "20", "--online-steps", "20", "--chunks", "2"]
+    _run("benchmarks/end_to_end.py", *args, "--systems", "sac", "crossq_small", "--out", str(tmp_path))
+    rows = {r["system"]: r for r in json.loads((tmp_path / "minutes.json").read_text())["rows"]}
+    crossq = rows["crossq_small"]
+    assert crossq["t_online"] > 0 and crossq["t_update"] == 0.0 and not crossq["online_compiled"]
+    expected = (5_000 * crossq["t_random"] + 95_000 * crossq["t_online"]) / 60_000
+    assert abs(crossq["minutes_100k"] - expected) < 1e-9
+
+
 def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -> None:
     # the speq preset at scale 0.02 (F = 200, 100 random steps): a checkpoint at 200, before its phase
     out = ["--env", "Pendulum-v1", "--out", str(tmp_path)]

@@ -71,3 +71,28 @@ def test_effective_paths_say_which_updates_a_preset_takes() -> None:
     assert plain.effective_paths()["phase_path"] == "reference" and plain.effective_paths()["dropout_method"] == "none"
     sde = make_model("speq", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, use_sde=True)
     assert isinstance(sde, SPEQ) and sde.effective_paths()["phase_fallback"] == "use_sde=True"
+
+
+def test_crossq_presets_are_sb3_contribs_class_with_its_defaults() -> None:
+    """CrossQ runs through sb3-contrib's own code and defaults; only the random warm-up is the harness's."""
+    from sb3_contrib import CrossQ
+
+    library = CrossQ("MlpPolicy", "Pendulum-v1")
+    model = make_model("crossq", "Hopper-v5")
+    small = make_model("crossq_small", "Hopper-v5")
+    assert type(model) is CrossQ and type(small) is CrossQ
+    assert model.learning_starts == small.learning_starts == 5_000  # the library's is 100
+    assert model.policy_delay == library.policy_delay == 3 and model.learning_rate == library.learning_rate == 1e-3
+    assert model.target_entropy == -3.0  # -|A| (sb3-contrib's "auto"), not the MBPO entropies of the other presets
+    assert model.policy.net_arch == library.policy.net_arch == {"pi": [256, 256], "qf": [1024, 1024]}
+    assert small.policy.net_arch == {"pi": [256, 256], "qf": [256, 256]}
+    assert model.critic.optimizer.defaults["betas"] == (0.5, 0.999)
+    assert model.policy.batch_norm_params == library.policy.batch_norm_params
+
+
+def test_crossq_gradient_steps_count_two_critics_and_every_third_actor_update() -> None:
+    model = make_model("crossq_small", "Pendulum-v1", learning_starts=100, policy_kwargs={"net_arch": [16]}, seed=0)
+    model.learn(400)
+    counted = model_gradient_count(model)
+    assert counted.critic_updates == 300 and counted.actor_updates == 100
+    assert counted.total == dry_count("crossq_small", 400, learning_starts=100).total == 2 * 300 + 100

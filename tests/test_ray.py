@@ -30,6 +30,7 @@ TINY = [
     "1",
     "--systems",
     "sac",
+    "crossq_small",
     "speq",
     "--steps",
     "120",
@@ -69,7 +70,7 @@ def table(path: Path, skip: set[str]) -> list[dict[str, str]]:
         return [{k: v for k, v in row.items() if k not in skip} for row in csv.DictReader(f)]
 
 
-def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_path: Path) -> None:
+def test_six_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_path: Path) -> None:
     ray_out, local_out = tmp_path / "ray", tmp_path / "local"
     result = subprocess.run(
         [*RUN, *TINY, "--out", str(ray_out), "--ray", cluster.address],
@@ -82,7 +83,7 @@ def test_four_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_pat
     assert result.returncode == 0, result.stdout[-2000:] + result.stderr[-3000:]
     # one progress line per finished run, naming the node that ran it: both nodes ran tasks
     done = re.findall(r"^done (\S+): return \S+ after 120 steps in \S+ s on node (\w+)$", result.stdout, re.M)
-    assert len(done) == 4, result.stdout
+    assert len(done) == 6, result.stdout
     nodes = {node.node_id[:12] for node in [cluster.head_node, *cluster.worker_nodes]}
     assert {node for _, node in done} == nodes, result.stdout
 

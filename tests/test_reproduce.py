@@ -114,6 +114,23 @@ def test_a_variant_of_an_environment(tmp_path: Path) -> None:
     assert "--env-set for Pendulum-v1" in error and "no_such_argument" in error
 
 
+def test_crossq_runs_through_the_harness_with_its_own_class(tmp_path: Path) -> None:
+    """sb3-contrib's CrossQ in run (with --set and --env-set), status and report; its gradient steps as counted."""
+    out = ["--out", str(tmp_path), "--threads", "1"]
+    variant = ["--set", "policy_kwargs=dict(net_arch=[16])", "--env-set", "max_episode_steps=100", "--tag", "tiny"]
+    harness("run", "--systems", "crossq_small", "crossq", *variant, *COMMON, *out)
+    for system in ("crossq_small", "crossq"):
+        run = rows(tmp_path / "runs" / f"{system}+tiny__Pendulum-v1__0.csv")
+        assert int(run[-1]["env_steps"]) == 200
+        assert int(run[-1]["gradient_steps"]) == dry_count(system, 200, learning_starts=100).total == 2 * 100 + 33
+        assert all(-1_700 < float(r["mean_return"]) < 0 for r in run)  # 100-step episodes
+        made_by = json.loads((tmp_path / "runs" / f"{system}+tiny__Pendulum-v1__0.json").read_text())["provenance"]
+        assert made_by[0]["algorithm"] == "CrossQ" and made_by[0]["sb3_contrib"]
+    assert "| crossq+tiny__Pendulum-v1__0 | done | 200 |" in harness("status", *out[:2]).stdout
+    table = harness("report", *out[:2]).stdout
+    assert "| crossq_small+tiny |" in table and "| crossq+tiny |" in table
+
+
 def test_an_interrupted_run_continues_from_its_checkpoint(tmp_path: Path) -> None:
     # killed once its first checkpoint is on disk, then run again: the run continues from there and
     # makes every online update and phase of the uninterrupted schedule, none twice
@@ -452,3 +469,20 @@ def test_tagged_variants_are_ordered_by_name_whatever_the_hash_seed() -> None:
     systems = {"speq_adaptive+warmup35k", "speq", "speq+n25k", "sac", "droq"}
     ranked = sorted(systems, key=reproduce.system_rank)
     assert ranked == ["sac", "droq", "speq", "speq+n25k", "speq_adaptive+warmup35k"]
+
+
+def test_the_external_anchors_are_drawn_and_tabled_as_other_code(tmp_path: Path) -> None:
+    """``report --anchors``: the archive's SAC, DroQ and CrossQ at the runs' last env step, beside this package's SAC."""
+    runs = {
+        ("sac", "Hopper-v5", seed): [(5_000, 0, 20.0, 0), (100_000, 190_000, value, 0)]
+        for seed, value in enumerate([900.0, 1_000.0])
+    }
+    write_runs(tmp_path, runs)
+    anchors = ROOT / "benchmarks" / "anchors" / "simbav2_archive_v4_300k.csv"
+    harness("report", "--out", str(tmp_path), "--anchors", str(anchors))
+    table = (tmp_path / "table1.md").read_text()
+    # the anchors' README table: 10 seeds each, evaluations within +-10k env steps averaged
+    assert "| Hopper-v5 | Hopper-v4 | 1,103 +- 388 (10) | 1,813 +- 942 (10) | 2,695 +- 247 (10) | 950 +- 71 (2) |" in table
+    assert "other code, not this package's" in table
+    assert (tmp_path / "figures" / "overview_Hopper-v5.png").stat().st_size > 10_000
+    assert "--anchors: no file" in refused("report", "--out", str(tmp_path), "--anchors", str(tmp_path / "none.csv"))
