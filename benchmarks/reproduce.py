@@ -43,12 +43,14 @@ import csv
 import hashlib
 import itertools
 import json
+import math
 import os
 import platform
 import random
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import threading
 import time
@@ -105,7 +107,7 @@ CLAIM = ["sac", "speq_no_phases", "speq", "droq"]
 PAPER_RATIOS = (5.4 / 12.3, 462 / 963, 4730 / 4673)
 #: how a run's score is read off its CSV, everywhere
 SCORE_RULE = (
-    "a run's score is its last evaluation, the final model's (10 episodes); 'mean at end' is the mean over "
+    "a run's score is its last evaluation, the final model's ({episodes}); 'mean at end' is the mean over "
     "every evaluation at its last env step (SPEQ: before and after its last phase, the same actor)"
 )
 #: axis labels of the figures, with units
@@ -463,6 +465,25 @@ def ray_node_dir(out: str) -> Path:
     return root / f"{Path(out).name}-{hashlib.sha1(str(Path(out).resolve()).encode()).hexdigest()[:8]}"
 
 
+def connect_ray(ray: Any, address: str, timeout: float = 10.0) -> None:
+    """
+    ``ray.init`` at ``address``, or one line naming it and why within about ``timeout`` seconds: a host:port
+    (``ray://`` too) where nothing answers is found with a plain TCP connect first (Ray would retry for minutes).
+    """
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if sep and port.isdigit():
+        try:
+            socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+        except OSError as error:
+            raise SystemExit(f"--ray {address}: no Ray cluster answers there ({error})") from None
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except (ConnectionError, RuntimeError, ValueError) as error:
+        first = str(error).strip().splitlines()[0] if str(error).strip() else type(error).__name__
+        raise SystemExit(f"--ray {address}: no Ray cluster to connect to ({first})") from None
+
+
 def run_on_ray(jobs: list[tuple[str, str, int]], args: dict) -> int:
     """
     Each run that is not done as one Ray task with ``num_cpus`` = ``--threads`` on the cluster at ``--ray``; its
@@ -484,7 +505,7 @@ def run_on_ray(jobs: list[tuple[str, str, int]], args: dict) -> int:
             todo.append((name, job))
     if not todo:
         return 0
-    ray.init(address=args["ray"], log_to_driver=False)
+    connect_ray(ray, args["ray"])
     driver = ray.get_runtime_context().get_node_id()
     cpus = ray.cluster_resources().get("CPU", 0)
     print(
@@ -600,6 +621,20 @@ def mean_std(values: Any, digits: int = 1) -> str:
     return f"{np.mean(values):,.{digits}f} +- {sample_std(values):,.{digits}f}"
 
 
+def episodes_text(out: Path) -> str:
+    """How many episodes each evaluation of the runs under ``out`` had, as their JSONs recorded (``--eval-episodes``)."""
+    counts = set()
+    for path in (out / "runs").glob("*.json"):
+        if path.with_suffix(".csv").exists() and "eval_episodes" in (recorded := json.loads(path.read_text())):
+            counts.add(int(recorded["eval_episodes"]))
+    if not counts:
+        return "episodes per evaluation not recorded"
+    if len(counts) == 1:
+        n = counts.pop()
+        return f"{n} episode{'' if n == 1 else 's'}"
+    return f"{' or '.join(map(str, sorted(counts)))} episodes, as each run recorded"
+
+
 def final_rows(rows: list[dict]) -> dict[tuple[str, str, int], dict]:
     """
     :data:`SCORE_RULE`: per run, its last row (the final model), with ``end_mean``, the mean over every
@@ -700,8 +735,8 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
     critics each add and SPEQ's difference to DroQ (differences of means with bootstrap intervals).
     """
     systems = [s for s in CLAIM if any(k[0] == s for k in final)]
-    if "speq" not in systems or len(systems) < 2:
-        return []
+    if "speq" not in systems or len(systems) < 2:  # no untagged comparison: a tagged variant's differences only
+        return differences_table(final, [])
     envs = sorted({k[1] for k in final if k[0] in systems})
     runs = {(s, e): [v for k, v in final.items() if k[:2] == (s, e)] for s in systems for e in envs}
     runs = {k: v for k, v in runs.items() if v}
@@ -727,6 +762,17 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
             f"| the paper (Table 1, 300k, 4 envs) | {PAPER_RATIOS[0]:.2f} | {PAPER_RATIOS[1]:.2f} | {PAPER_RATIOS[2]:.2f} |"
         )
         lines.append(f"| measured | {ratios['gradient_steps']:.2f} | {ratios['minutes']:.2f} | {ratios['mean_return']:.2f} |")
+    return lines + differences_table(final, both)
+
+
+def differences_table(final: dict[tuple[str, str, int], dict], both: list[str]) -> list[str]:
+    """
+    What the phases and the critics each add, and SPEQ against DroQ (named where ``both``, the envs where both
+    ran, is not empty), per env: differences of mean scores with bootstrap intervals; each tagged variant's
+    among its own systems too.
+    """
+    lines: list[str] = []
+    envs = sorted({k[1] for k in final})
     pairs = [
         ("speq", "speq_no_phases", "phases"),
         ("speq_no_phases", "sac", "critics"),
@@ -770,37 +816,37 @@ def aggregate(
     The aggregate table of ``systems`` over ``envs``: each run's score divided by the best mean over seeds of
     these systems on its env, the IQM with a bootstrap interval stratified by env; the table and its figures.
     """
-    best = {
-        e: max(
-            np.mean([v["mean_return"] for k, v in final.items() if k[:2] == (s, e)])
-            for s in systems
-            if (s, e) in {k[:2] for k in final}
-        )
+    present = {k[:2] for k in final}
+    means = {
+        e: [np.mean([v["mean_return"] for k, v in final.items() if k[:2] == (s, e)]) for s in systems if (s, e) in present]
         for e in envs
     }
+    best = {e: max(values) for e, values in means.items()}
+    normalised = [e for e in envs if min(means[e]) > 0]  # score / best means nothing where returns are not positive
     lines = [f"| system | gradient steps | {minutes_label} | final score mean +- std | normalised IQM [95% CI] | runs |"]
     lines += ["|---|---|---|---|---|---|"]
     summary = {}
     for s in systems:
         runs = [v for k, v in final.items() if k[0] == s and k[1] in envs]
         scores = np.array([v["mean_return"] for v in runs])
-        by_env = [np.array([v["mean_return"] / abs(best[e]) if best[e] else 0.0 for v in runs if v["env"] == e]) for e in envs]
+        by_env = [np.array([v["mean_return"] / best[e] for v in runs if v["env"] == e]) for e in normalised]
         by_env = [g for g in by_env if len(g)]
-        lo, hi = bootstrap_ci(by_env, iqm)
+        lo, hi = bootstrap_ci(by_env, iqm) if by_env else (math.nan, math.nan)
         summary[s] = {
             "gradient_steps": float(np.mean([v["gradient_steps"] for v in runs])),
             "minutes": float(np.mean([v["minutes"] for v in runs])),
             "score_mean": float(scores.mean()),
             "score_std": sample_std(scores),
-            "iqm": iqm(np.concatenate(by_env)),
+            "iqm": iqm(np.concatenate(by_env)) if by_env else math.nan,
             "iqm_ci": [lo, hi],
             "runs": len(runs),
         }
         m = summary[s]
-        lines.append(
-            f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | "
-            f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}] | {len(runs)} |"
-        )
+        cell = f"{m['iqm']:.2f} [{lo:.2f}, {hi:.2f}]" if by_env else "n/a: no env with positive mean scores"
+        lines.append(f"| {s} | {m['gradient_steps']:,.0f} | {m['minutes']:.1f} | {mean_std(scores)} | {cell} | {len(runs)} |")
+    left_out = [e for e in envs if e not in normalised]
+    if left_out:
+        lines += ["", f"Left out of the normalised IQM (a mean score not above 0): {', '.join(left_out)}."]
     return lines, summary
 
 
@@ -941,9 +987,10 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
     ]
     minutes_label = "minutes (measured alike)" if timing else "wall minutes"
     lines += [
-        f"Score: {SCORE_RULE}. +-: the sample std (ddof = 1) over runs. Normalised IQM: the interquartile mean "
-        "of score / the best system's mean on that env, with a 95% bootstrap interval that resamples seeds "
-        "within each env (2,000 resamples).",
+        f"Score: {SCORE_RULE.format(episodes=episodes_text(out))}. +-: the sample std (ddof = 1) over runs. "
+        "Normalised IQM: the interquartile mean of score / the best system's mean on that env (0 is a return of 0), "
+        "with a 95% bootstrap interval that resamples seeds within each env (2,000 resamples); an env where some "
+        "system's mean score is not above 0 is left out of it, as the ratio means nothing there.",
         "",
     ]
     table, summary = aggregate(final, systems, compared, minutes_label)
@@ -1313,8 +1360,8 @@ def check_jobs(jobs: list[tuple[str, str, int]], args: dict) -> None:
         except gym.error.Error as error:
             raise SystemExit(f"--envs {env_id}: {error}") from None
     for system, env_id in sorted({(s, e) for s, e, _ in jobs}):
-        try:  # the constructor's checks, without building the networks
-            make_model(system, env_id, scale=args["scale"], seed=0, device="cpu", _init_setup_model=False, **args["overrides"])
+        try:  # every check the constructor runs: the model built as the run will build it (its buffer left unwritten)
+            make_model(system, env_id, scale=args["scale"], seed=0, device="cpu", **args["overrides"])
         except (TypeError, ValueError) as error:
             raise SystemExit(f"--systems {system} --envs {env_id}: {error}") from None
     for env_id in sorted({e for _, e, _ in jobs}) if args.get("env_kwargs") else []:
@@ -1456,6 +1503,8 @@ def main() -> None:
     unknown = [s for s in args.systems if s not in PRESETS]
     if unknown:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
+    if args.budget_of is not None and args.budget_of not in PRESETS:
+        parser.error(f"--budget-of: unknown system {args.budget_of!r}; choose from {sorted(PRESETS)}")
     overrides, env_kwargs = parse_overrides(args.overrides), parse_overrides(args.env_kwargs, "--env-set")
     if (overrides or env_kwargs or args.tag) and not re.fullmatch(r"[A-Za-z0-9_.-]+", args.tag):
         flag = "--set" if overrides else "--env-set"

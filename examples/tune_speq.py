@@ -56,6 +56,8 @@ def main() -> None:
         parser.error(f"--trials must be >= 1, got {args.trials}")
     if args.eval_episodes < 1:
         parser.error(f"--eval-episodes must be >= 1, got {args.eval_episodes}")
+    if args.learning_starts < 0:
+        parser.error(f"--learning-starts must be >= 0, got {args.learning_starts}")
     if args.heartbeat < 0:
         parser.error(f"--heartbeat must be >= 0 seconds (0: off), got {args.heartbeat}")
     for flag, (low, high) in (("--freq-range", args.freq_range), ("--steps-range", args.steps_range)):

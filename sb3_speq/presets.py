@@ -16,6 +16,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
+from sb3_speq.speq.checks import check_shared
 from sb3_speq.speq.early_stopping import EarlyStopping
 from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
@@ -215,6 +216,7 @@ def make_model(
     if policy_kwargs and isinstance(overrides.get("policy_kwargs", {}), dict):
         kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
     kwargs.update(overrides)
+    check_shared(kwargs)  # SPEQ checks these itself; SAC and CrossQ would train on them
     model = ENGINES[spec.algo]("MlpPolicy", env, **kwargs)
     if spec.exploration_noise is not None and model.action_noise is None:
         dim = get_action_dim(model.action_space)

@@ -114,7 +114,11 @@ def test_rl_zoo_workers_started_at_once_fill_one_study_then_retrain_its_best(ser
         "-params",
         "learning_starts:100",
     ]
-    finish([start(retrain, tmp_path)])
+    (printed,) = finish([start(retrain, tmp_path)])
+    # the trial's values are what it prints, not the YAML's
+    assert f"('stabilization_freq', {best.params['stabilization_freq']})" in printed, printed[-3000:]
+    assert f"('stabilization_steps', {best.params['stabilization_steps']})" in printed
+    assert "Default hyperparameters for environment" not in printed
     model = SPEQ.load(tmp_path / "best" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
     assert (model.stabilization_freq, model.stabilization_steps) == (
         best.params["stabilization_freq"],
@@ -272,3 +276,10 @@ def test_a_study_with_other_directions_is_refused_and_left_as_it_was(server: dic
     again = optuna.load_study(study_name="existing", storage=url)
     assert [d.name for d in again.directions] == ["MAXIMIZE"] and len(again.trials) == 1
     assert [s.study_name for s in optuna.get_all_study_summaries(url)] == ["existing"]
+
+
+def test_a_file_that_is_not_a_sqlite_database_is_one_clear_line(tmp_path: Path) -> None:
+    (tmp_path / "notadb.db").write_text("not a database\n")
+    with pytest.raises(StorageError, match=r"^storage sqlite:///\S*notadb.db: the file \S*notadb.db is not a SQLite database"):
+        open_storage(f"sqlite:///{tmp_path / 'notadb.db'}")
+    assert (tmp_path / "notadb.db").read_text() == "not a database\n"  # left as it was

@@ -138,6 +138,7 @@ def test_rl_zoo_refuses_a_journal_study_with_other_directions(tmp_path: Path) ->
         (["--freq-range", "300", "100"], "--freq-range"),
         (["--steps-range", "0", "10"], "--steps-range"),
         (["--heartbeat", "-1"], "--heartbeat"),
+        (["--learning-starts", "-5"], "--learning-starts must be >= 0, got -5"),
     ],
 )
 def test_the_tuning_example_refuses_bad_flags(flags: list[str], named: str, tmp_path: Path) -> None:

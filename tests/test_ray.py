@@ -150,3 +150,12 @@ def test_a_run_whose_node_dies_is_retried_on_the_other_node(cluster: Any, tmp_pa
     # complete, once: every evaluation of the schedule, none twice (and the final model's, after the last update)
     rows = table(out / "runs" / f"{victim}.csv", set())
     assert [int(r["env_steps"]) for r in rows] == [*range(20, 620, 20), 600], [r["env_steps"] for r in rows]
+
+
+@pytest.mark.parametrize("address", ["127.0.0.1:1", "ray://127.0.0.1:1"])
+def test_an_address_where_no_cluster_answers_fails_in_one_line(address: str, tmp_path: Path) -> None:
+    command = [*RUN, "--systems", "sac", "--steps", "200", "--seeds", "0", "--ray", address, "--out", str(tmp_path)]
+    started = time.monotonic()
+    result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode != 0 and time.monotonic() - started < 60
+    assert result.stderr.strip().splitlines()[-1].startswith(f"--ray {address}: no Ray cluster answers there")

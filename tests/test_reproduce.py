@@ -54,6 +54,7 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
 
     report = harness("report", "--out", str(tmp_path))
     table = (tmp_path / "table1.md").read_text()
+    assert "the final model's (1 episode)" in table  # --eval-episodes 1, as the runs recorded it
     assert f"| speq | {speq_budget:,} |" in table
     assert "At the gradient budget of speq (Figure 3)" in table
     # SAC and SPEQ alone: their difference, under a heading that names no DroQ
@@ -288,6 +289,16 @@ def test_bad_sets_and_tags_are_refused_before_any_run(tmp_path: Path) -> None:
     # SB3's SAC has no early_stopping: refused before the speq run listed first has started
     error = refused("run", "--systems", "speq", "sac", "--set", "early_stopping=None", "--tag", "t", *out)
     assert "--systems sac" in error and "early_stopping" in error
+    # every check the constructors run, before the first run: SPEQ's own, and the SB3 arguments SAC takes unchecked
+    for setting, message in (
+        ("stabilization_steps=-1", "stabilization_steps must be an integer >= 0, got -1"),
+        ("early_stopping=dict(patience=0)", "early_stopping.patience must be an integer >= 1, got 0"),
+        ("online_compile=maybe", "online_compile must be one of (True, False, 'auto'), got 'maybe'"),
+    ):
+        assert message in refused("run", "--systems", "speq", "--set", setting, "--tag", "t", *out)
+    assert "batch_size must be an integer >= 1, got 0" in refused(
+        "run", "--systems", "sac", "--set", "batch_size=0", "--tag", "t", *out
+    )
     assert not (tmp_path / "runs").exists() and not (tmp_path / "checkpoints").exists()
 
 
@@ -486,3 +497,35 @@ def test_the_external_anchors_are_drawn_and_tabled_as_other_code(tmp_path: Path)
     assert "other code, not this package's" in table
     assert (tmp_path / "figures" / "overview_Hopper-v5.png").stat().st_size > 10_000
     assert "--anchors: no file" in refused("report", "--out", str(tmp_path), "--anchors", str(tmp_path / "none.csv"))
+
+
+def test_a_tagged_variant_alone_still_gets_its_own_differences(tmp_path: Path) -> None:
+    runs = {
+        (f"{system}+n64", "A-v0", seed): [(100, 10, value + seed, 1)]
+        for system, value in (("sac", 10.0), ("speq", 50.0))
+        for seed in range(2)
+    }
+    write_runs(tmp_path, runs)
+    harness("report", "--out", str(tmp_path))
+    assert "| A-v0 | both (n64): speq+n64 - sac+n64 | 40.0 |" in (tmp_path / "table1.md").read_text()
+
+
+def test_the_normalised_iqm_leaves_out_envs_whose_returns_are_not_positive(tmp_path: Path) -> None:
+    runs = {("sac", "P-v0", 0): [(100, 10, -800.0, 0)], ("speq", "P-v0", 0): [(100, 10, -200.0, 0)]}
+    runs |= {("sac", "A-v0", 0): [(100, 10, 50.0, 0)], ("speq", "A-v0", 0): [(100, 10, 100.0, 0)]}
+    write_runs(tmp_path, runs)
+    harness("report", "--out", str(tmp_path))
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    # on A-v0 alone: SPEQ is the best (1.0), SAC half of it; Pendulum-like negative returns would invert the ratio
+    assert summary["speq"]["iqm"] == 1.0 and summary["sac"]["iqm"] == 0.5
+    assert "Left out of the normalised IQM (a mean score not above 0): P-v0." in (tmp_path / "table1.md").read_text()
+    write_runs(tmp_path, {k: v for k, v in runs.items() if k[1] == "P-v0"})
+    (tmp_path / "runs" / "sac__A-v0__0.csv").unlink()
+    (tmp_path / "runs" / "speq__A-v0__0.csv").unlink()
+    harness("report", "--out", str(tmp_path))
+    assert "n/a: no env with positive mean scores" in (tmp_path / "table1.md").read_text()
+
+
+def test_an_unknown_budget_system_is_a_parser_error(tmp_path: Path) -> None:
+    error = refused("run", "--systems", "sac", "--budget-of", "bogus", *COMMON, "--out", str(tmp_path))
+    assert "--budget-of: unknown system 'bogus'" in error and not (tmp_path / "runs").exists()

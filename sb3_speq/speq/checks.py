@@ -93,6 +93,30 @@ def check_settings(values: dict[str, Any], policy_base: type) -> None:
         )
 
 
+#: SB3 off-policy arguments that SB3's SAC and sb3-contrib's CrossQ take unchecked, with their bounds
+SHARED_NUMBERS: dict[str, tuple[float, float, bool]] = {
+    "batch_size": (1, math.inf, True),
+    "learning_starts": (0, math.inf, True),
+    "buffer_size": (1, math.inf, True),
+    "policy_delay": (1, math.inf, True),
+    "gamma": (0.0, 1.0, False),
+    "tau": (0.0, 1.0, False),
+}
+
+
+def check_shared(values: dict[str, Any]) -> None:
+    """
+    Check the arguments in ``values`` that SB3's SAC and CrossQ would take unchecked (a ``batch_size`` of 0 trains
+    on empty batches): ``ValueError`` names the first bad one; absent arguments keep their defaults.
+    """
+    for name, (low, high, integer) in SHARED_NUMBERS.items():
+        if name in values:
+            check_number(name, values[name], low, high, integer=integer)
+    steps = values.get("gradient_steps", 1)
+    if steps != -1:  # -1: as many updates as env steps in the rollout (SB3)
+        check_number("gradient_steps (or -1)", steps, 1, integer=True)
+
+
 def init_arguments(cls: type) -> set[str]:
     """
     The named arguments of ``cls``'s constructor: over its MRO, up to the first ``__init__`` that takes no

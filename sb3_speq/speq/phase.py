@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any, overload
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch as th
@@ -26,11 +27,12 @@ LOSS_WINDOW = 500
 
 
 @dataclass(frozen=True)
-class PhaseStats:
+class PhaseStats(Mapping[str, float]):
     """
     What one stabilization phase did: returned by :meth:`SPEQ.stabilize`, given to
-    :meth:`StabilizationCallback.on_phase_end` and logged as ``speq/phase_<name>``; ``stats["q_bias_before"]``
-    reads a figure by its logged name.
+    :meth:`StabilizationCallback.on_phase_end` and logged as ``speq/phase_<name>``. A read-only mapping of those
+    names to the figures (``stats["q_bias_before"]``, ``dict(stats)``, ``stats.get("val_best")``), and the same
+    figures as attributes.
 
     :param updates: updates made (N, or fewer when early stopping ended the phase)
     :param seconds: wall time of the phase
@@ -87,18 +89,11 @@ class PhaseStats:
     def __getitem__(self, key: str) -> float:
         return self.as_dict()[key]
 
-    def __contains__(self, key: object) -> bool:
-        return key in self.as_dict()
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.as_dict())
 
-    @overload
-    def get(self, key: str) -> float | None: ...
-
-    @overload
-    def get(self, key: str, default: float) -> float: ...
-
-    def get(self, key: str, default: float | None = None) -> float | None:
-        """A figure by its logged name, or ``default`` (as ``dict.get``)."""
-        return self.as_dict().get(key, default)
+    def __len__(self) -> int:
+        return len(self.as_dict())
 
     def record(self, logger: Logger) -> None:
         """Log every figure under ``speq/phase_*``."""

@@ -5,8 +5,11 @@ imported, or by ``sb3-speq-zoo``) adds SPEQ, its sampler and its YAML to RL Zoo'
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import io
 import os
+import pprint
 from collections import OrderedDict
 from dataclasses import asdict, is_dataclass
 from importlib import resources
@@ -15,6 +18,8 @@ from typing import Any
 
 #: algorithm names this package adds to RL Zoo
 ZOO_ALGOS = ("speq",)
+#: the line after which RL Zoo's ``read_hyperparameters`` prints the hyperparameters it read
+_ZOO_HYPERPARAMS_HEADER = "Default hyperparameters for environment"
 
 
 def hyperparams_path(algo: str = "speq") -> Path:
@@ -79,10 +84,13 @@ def _read_hyperparameters(self: Any, read: Any) -> Any:
     if not (self.storage and self.study_name) or trial_id is None:
         return read(self)
     self.trial_id = None
+    printed = io.StringIO()
     try:
-        hyperparams, _ = read(self)
+        with contextlib.redirect_stdout(printed):  # RL Zoo prints the YAML's values: the trial's are printed below
+            hyperparams, _ = read(self)
     finally:
         self.trial_id = trial_id
+    print(printed.getvalue().split(_ZOO_HYPERPARAMS_HEADER)[0], end="")
     print(f"Loading trial {trial_id} of study {self.study_name!r}")
     params = self.load_trial(self.storage, self.study_name, trial_id, convert=False)
     base = hyperparams.get("policy_kwargs")
@@ -91,7 +99,10 @@ def _read_hyperparameters(self: Any, read: Any) -> Any:
         converted = hyperparams_opt.convert_speq_params(params, _as_dict(hyperparams.get("early_stopping")))
     custom = self.custom_hyperparams or {}
     hyperparams.update({k: v for k, v in converted.items() if k not in custom})
-    return hyperparams, OrderedDict(sorted(hyperparams.items()))
+    saved = OrderedDict(sorted(hyperparams.items()))
+    print(f"Hyperparameters of trial {trial_id} (the YAML's, the trial's over them, -params over both):")
+    pprint.pprint(saved)
+    return hyperparams, saved
 
 
 def _optimize(self: Any, optimize: Any) -> Any:

@@ -68,7 +68,9 @@ def open_storage(
     except ImportError as error:
         raise StorageError(f"storage {shown}: {_missing_driver(error)}") from None
     try:
-        engine.connect().close()
+        with engine.connect() as connection:
+            if parsed.get_backend_name() == "sqlite":  # SQLite opens any file: the first read finds out
+                connection.exec_driver_sql("PRAGMA schema_version")
     except DBAPIError as error:
         message = str(error.orig).strip().splitlines()[0] if error.orig is not None else str(error)
         raise StorageError(f"storage {shown}: {_unreachable(parsed, message)}: {message}") from None
@@ -80,6 +82,8 @@ def open_storage(
 def _unreachable(url: Any, message: str) -> str:
     """Why the server of ``url`` (a SQLAlchemy URL) did not take a connection, from its driver's ``message``."""
     if url.get_backend_name() == "sqlite":
+        if "not a database" in message:
+            return f"the file {url.database} is not a SQLite database"
         return f"the database file {url.database} cannot be opened"
     if "password" in message or "authentication" in message:
         return f"the server refused the credentials of user {url.username!r}"
