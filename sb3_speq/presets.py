@@ -167,16 +167,21 @@ def scaled_defaults(algo: str, scale: float = 1.0) -> dict[str, int]:
     return {name: max(int(value * scale), 1) for name, value in values.items()}
 
 
-def _scaled_stopping(settings: dict[str, Any], scale: float) -> dict[str, Any]:
-    """A preset's early stopping at ``scale``: its update counts shrink with N, a ``lag`` stays a multiple of checks."""
+def _scaled_stopping(settings: dict[str, Any], scale: float, override: dict[str, Any]) -> dict[str, Any]:
+    """
+    A preset's early stopping at ``scale`` with the user's ``override`` over it: its update counts shrink with N.
+    A preset's ``lag`` is a number of updates (10,000 at scale 1), whatever the ``check_freq``: rounded to the
+    nearest multiple of the check interval in effect (at least one), unless the override sets ``lag`` itself.
+    """
     scaled = {"check_freq": EarlyStopping.check_freq, **settings}
-    lag_checks = scaled["lag"] // scaled["check_freq"] if scaled.get("lag") is not None else None
     for name in ("patience", "check_freq", "min_steps"):
         if name in scaled:
             scaled[name] = max(int(scaled[name] * scale), 1 if name != "min_steps" else 0)
-    if lag_checks is not None:
-        scaled["lag"] = lag_checks * scaled["check_freq"]
-    return scaled
+    merged = {**scaled, **override}
+    check_freq = merged["check_freq"]
+    if settings.get("lag") is not None and "lag" not in override and isinstance(check_freq, int) and check_freq >= 1:
+        merged["lag"] = max(round(settings["lag"] * scale / check_freq), 1) * check_freq
+    return merged
 
 
 def make_model(
@@ -208,9 +213,10 @@ def make_model(
         policy_kwargs["dropout_rate"] = env_settings["dropout_rate"]
     kwargs.update(spec.kwargs)
     if spec.early_stopping is not None:
-        stopping = _scaled_stopping(spec.early_stopping, scale)
         override = overrides.pop("early_stopping", {})
-        kwargs["early_stopping"] = {**stopping, **override} if isinstance(override, dict) else override
+        kwargs["early_stopping"] = (
+            _scaled_stopping(spec.early_stopping, scale, override) if isinstance(override, dict) else override
+        )
     if spec.exploration_noise is not None:
         kwargs["exploration"] = "mean"
     if policy_kwargs and isinstance(overrides.get("policy_kwargs", {}), dict):

@@ -10,6 +10,7 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
+from sb3_speq.presets import make_model
 from sb3_speq.speq import early_stopping, fast_phase
 from sb3_speq.speq.early_stopping import PhaseValidation
 from tests.conftest import tiny_kwargs
@@ -325,10 +326,41 @@ def test_the_tolerance_is_checked() -> None:
 
 
 def test_the_lag_is_checked() -> None:
-    with pytest.raises(ValueError, match=r"early_stopping.lag must be a multiple of check_freq \(100\), got 150"):
+    with pytest.raises(
+        ValueError, match=r"early_stopping.lag must be a multiple of early_stopping.check_freq \(100\), got 150"
+    ):
         early_stopping.EarlyStopping(patience=10, metric="converged", check_freq=100, lag=150)
     with pytest.raises(ValueError, match=r"early_stopping.lag must be an integer >= 1, got 0"):
         early_stopping.EarlyStopping(patience=10, metric="converged", lag=0)
+
+
+def test_a_check_freq_override_keeps_the_presets_lag_in_updates() -> None:
+    """``speq_converged``'s lag is 10,000 updates whatever the check interval; a lag the user sets is theirs."""
+    for check_freq, lag in ((7, 10_003), (500, 10_000), (1_000, 10_000), (3_000, 9_000)):
+        model = make_model("speq_converged", "Pendulum-v1", early_stopping={"check_freq": check_freq})
+        assert isinstance(model, SPEQ) and model.early_stopping is not None
+        assert (model.early_stopping.check_freq, model.early_stopping.lag) == (check_freq, lag)
+    with pytest.raises(ValueError, match=r"lag must be a multiple of early_stopping.check_freq \(7\), got 10$"):
+        make_model("speq_converged", "Pendulum-v1", early_stopping={"check_freq": 7, "lag": 10})
+
+
+def test_a_lag_that_cannot_fit_in_n_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"early_stopping.lag \(10000\) must be below stabilization_steps \(5000\)"):
+        make_model("speq_converged", "Pendulum-v1", stabilization_steps=5_000)
+    # a phase run by hand with fewer updates than the lag says that it measured no change, not "after the warm-up"
+    model = converged(tolerance=0.01, patience=100, check_freq=100, lag=500)
+    stats = model.stabilize(300)
+    assert stats.validation is not None and stats.validation.checks == 0
+    line = stats.describe(1, model.num_timesteps, 300)
+    assert "none measured: no check had the lag's updates behind it" in line and "warm-up" not in line
+
+
+@pytest.mark.parametrize("updates", ["critic_actor", "actor"])
+def test_the_stop_rule_needs_a_frozen_policy(updates: str) -> None:
+    with pytest.raises(
+        ValueError, match=rf"early_stopping needs stabilization_updates='critic'.*got stabilization_updates='{updates}'"
+    ):
+        make_model("speq_converged", "Pendulum-v1", stabilization_updates=updates)
 
 
 def test_the_lagged_change_is_against_the_values_lag_updates_earlier() -> None:

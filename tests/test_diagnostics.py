@@ -101,6 +101,20 @@ def test_phase_hook_sees_every_phase_and_replaces_the_default_schedule():
             assert key in stats
 
 
+def test_phase_stats_are_a_read_only_mapping_of_the_logged_names() -> None:
+    """``dict(stats)`` and ``list(stats)`` work (they raised KeyError: 0), with the attributes and ``as_dict``."""
+    model = SPEQ("MlpPolicy", "Pendulum-v1", learning_starts=50, seed=0, policy_kwargs={"net_arch": [8]})
+    model.learn(60)
+    stats = model.stabilize(10)
+    assert dict(stats) == stats.as_dict() and list(stats) == list(stats.as_dict())
+    assert len(stats) == len(stats.as_dict()) and stats["updates"] == stats.updates == 10
+    assert stats.get("val_best") is None and "seconds" in stats and 0 not in stats
+    with pytest.raises(KeyError):
+        stats["no_such_figure"]
+    with pytest.raises(TypeError):
+        stats["updates"] = 3  # type: ignore[index]
+
+
 @pytest.mark.parametrize(("n_updates", "window"), [(600, 300), (1_200, 500), (7, 3)])
 def test_phase_losses_average_fixed_windows(n_updates: int, window: int) -> None:
     """critic_loss_start / _end: the first and the last min(500, updates // 2) updates, whatever the blocks."""

@@ -84,12 +84,32 @@ def check_settings(values: dict[str, Any], policy_base: type) -> None:
         n_critics = (values["policy_kwargs"] or {}).get("n_critics", 2)
         name = "n_target_critics (at most policy_kwargs['n_critics'])"
         check_number(name, values["n_target_critics"], 1, n_critics, integer=True)
+    check_stop_rule(values)
     buffer_class = values["replay_buffer_class"] or ReplayBuffer
     held_out = issubclass(buffer_class, ReplayBuffer | DictReplayBuffer) and buffer_class.__name__ != "HerReplayBuffer"
     if values["early_stopping"] is not None and not held_out:
         raise ValueError(
             "early_stopping needs SB3's ReplayBuffer or DictReplayBuffer to hold out a validation set, "
             f"got replay_buffer_class={buffer_class.__name__}"
+        )
+
+
+def check_stop_rule(values: dict[str, Any]) -> None:
+    """The stop rule (``early_stopping``, parsed) against the phase it would stop: a frozen actor, a lag within N."""
+    stopping = values["early_stopping"]
+    if stopping is None:
+        return
+    if values["stabilization_updates"] != "critic":
+        raise ValueError(
+            "early_stopping needs stabilization_updates='critic': the stop rule measures the critics settling against "
+            f"a frozen policy, got stabilization_updates={values['stabilization_updates']!r}"
+        )
+    n_updates = values["stabilization_steps"]
+    scheduled = values["stabilization_freq"] > 0 and n_updates > 0  # phases by hand (stabilize(n)) take their own n
+    if stopping.metric == "converged" and stopping.lag is not None and scheduled and n_updates <= stopping.lag:
+        raise ValueError(
+            f"early_stopping.lag ({stopping.lag}) must be below stabilization_steps ({n_updates}): the rule measures "
+            "the change over lag updates, so no check of a phase could ever compare"
         )
 
 

@@ -81,7 +81,9 @@ class EarlyStopping:
         if self.lag is not None:
             check_number("early_stopping.lag", self.lag, 1, integer=True)
             if self.lag % self.check_freq:
-                raise ValueError(f"early_stopping.lag must be a multiple of check_freq ({self.check_freq}), got {self.lag}")
+                raise ValueError(
+                    f"early_stopping.lag must be a multiple of early_stopping.check_freq ({self.check_freq}), got {self.lag}"
+                )
 
     @classmethod
     def parse(cls, value: EarlyStopping | dict[str, Any] | None) -> EarlyStopping | None:

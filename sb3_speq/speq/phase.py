@@ -114,7 +114,12 @@ class PhaseStats(Mapping[str, float]):
         v = self.validation
         if v is None:
             return line
-        best = "none after the warm-up" if v.best_step is None else f"{v.best:.4g} at update {v.best_step}"
+        if v.best_step is not None:
+            best = f"{v.best:.4g} at update {v.best_step}"
+        elif v.metric == "converged":  # the first change needs a lag's worth of updates behind a check
+            best = "none measured: no check had the lag's updates behind it"
+        else:
+            best = "none after the warm-up"
         ended = f"stopped early after {self.updates} of {n_updates}" if v.stopped_early else f"ran all {self.updates}"
         restored = ", best critics restored" if v.restored else ""
         return f"{line}\n  validation {v.metric}: {v.first:.4g} -> best {best} -> {v.last:.4g}; {ended}{restored}"
