@@ -213,7 +213,10 @@ def status(out: Path, export: Path | None = None) -> list[str]:
         "| run | state | env steps | gradient steps | last score | wall minutes so far | resumed at |",
         "|---|---|---|---|---|---|---|",
     ]
-    for name, state, evaluations, checkpoint in run_states(out):
+    states = run_states(out)
+    if not states:
+        return [f"no runs under {out} (neither finished in {out / 'runs'} nor checkpointed in {out / 'checkpoints'})"]
+    for name, state, evaluations, checkpoint in states:
         last = evaluations[-1] if evaluations else {}
         seconds = checkpoint["elapsed"] if checkpoint is not None else float(last.get("wall_seconds", 0.0))
         cells = [int(last.get("env_steps", 0)), int(last.get("gradient_steps", 0))]
@@ -942,7 +945,7 @@ def curves(
         ax.set_xlabel(x_label)
         ax.set_ylabel(AXIS_LABELS["mean_return"])
         if x_key == "gradient_steps" and not budget:  # at one budget the linear axis reads better
-            ax.set_xscale("log")
+            log_x(ax)
         elif x_key != "minutes":
             ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda v, _: f"{v / 1000:g}k"))
     for ax in axes[0]:
@@ -1214,7 +1217,7 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str, anchors: list
             ax.set_xlabel(minutes_label if x_key == "minutes" else AXIS_LABELS[x_key])
             ax.set_ylabel(AXIS_LABELS["mean_return"])
             ax.grid(alpha=0.3)
-        axes[1].set_xscale("log")
+        log_x(axes[1])
         # below the panels, so that no point (Ant's 5k one, say) is hidden
         entries = len(order) + (len(DRAWN) if anchors is not None else 0)
         fig.legend(loc="lower center", ncol=min(entries, 3), fontsize=8, frameon=False)
@@ -1272,6 +1275,12 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str, anchors: list
         fig.savefig(figures / name, dpi=110)
         plt.close(fig)
         print(f"wrote {figures / name}")
+
+
+def log_x(ax: Any) -> None:
+    """A log x axis, where a line has a point above 0 (runs that made no update yet have none: the axis stays linear)."""
+    if any(np.size(line.get_xdata()) and np.max(line.get_xdata()) > 0 for line in ax.lines):
+        ax.set_xscale("log")
 
 
 def std_or_none(values: np.ndarray) -> np.ndarray | None:
@@ -1503,6 +1512,8 @@ def main() -> None:
     unknown = [s for s in args.systems if s not in PRESETS]
     if unknown:
         raise SystemExit(f"--systems: unknown {unknown}; choose from {sorted(PRESETS)}")
+    if args.save_model is not None and Path(args.save_model).exists() and not Path(args.save_model).is_dir():
+        parser.error(f"--save-model: {args.save_model} is a file, not a folder")
     if args.budget_of is not None and args.budget_of not in PRESETS:
         parser.error(f"--budget-of: unknown system {args.budget_of!r}; choose from {sorted(PRESETS)}")
     overrides, env_kwargs = parse_overrides(args.overrides), parse_overrides(args.env_kwargs, "--env-set")

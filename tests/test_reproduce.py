@@ -529,3 +529,17 @@ def test_the_normalised_iqm_leaves_out_envs_whose_returns_are_not_positive(tmp_p
 def test_an_unknown_budget_system_is_a_parser_error(tmp_path: Path) -> None:
     error = refused("run", "--systems", "sac", "--budget-of", "bogus", *COMMON, "--out", str(tmp_path))
     assert "--budget-of: unknown system 'bogus'" in error and not (tmp_path / "runs").exists()
+
+
+def test_runs_that_made_no_update_yet_are_reported_on_a_linear_axis(tmp_path: Path) -> None:
+    write_runs(tmp_path, {("sac", "A-v0", seed): [(50, 0, -10.0 - seed, 0), (100, 0, -9.0, 0)] for seed in range(2)})
+    harness("report", "--out", str(tmp_path))  # a log axis over no positive gradient step failed the report
+    assert (tmp_path / "figures" / "figure1_score_vs_gradient_steps.png").exists()
+
+
+def test_status_of_an_empty_folder_and_a_save_model_path_that_is_a_file(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    assert f"no runs under {tmp_path / 'empty'}" in harness("status", "--out", str(tmp_path / "empty")).stdout
+    (tmp_path / "a_file").write_text("x")
+    error = refused("run", "--systems", "sac", *COMMON, "--save-model", str(tmp_path / "a_file"), "--out", str(tmp_path))
+    assert "--save-model:" in error and "is a file, not a folder" in error and not (tmp_path / "runs").exists()
