@@ -100,8 +100,7 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     t_online = float(np.median([c.mean() for c in np.array_split(online, args.chunks)]))
     row: dict[str, Any] = {"system": system, "env": env_id, "t_random": 1e3 * t_random, "t_online": 1e3 * t_online}
     row.update(t_update=0.0, compile=0.0, horizon_seconds=total)
-    row_loss = getattr(model, "_row_loss", None)
-    online_compiled = row_loss is not None and row_loss.compiled
+    online_compiled = isinstance(model, SPEQ) and model.effective_paths()["online_compile"]
     if online_compiled:  # compiled in the first online update (SPEQ's UTD 1 stays eager: its phases compile)
         row.update(compile=max(float(online[0]) - t_online, 0.0))
     if system == "speq":

@@ -254,7 +254,10 @@ def test_a_non_finite_held_out_value_raises_as_a_training_loss_does() -> None:
 
     model = adaptive()
     model.replay_buffer.rewards[:] = np.nan  # type: ignore[union-attr]
-    with pytest.raises(NonFiniteLossError, match=r"held-out validation td is nan in stabilization phase 1 after 0 updates"):
+    with pytest.raises(
+        NonFiniteLossError,
+        match=r"held-out validation td is nan after 0 updates .* in stabilization phase 1; training stopped",
+    ):
         model.stabilize(500)
 
 

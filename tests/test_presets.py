@@ -21,8 +21,10 @@ def test_redq_count_with_the_reference_ensemble_of_10() -> None:
 
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_each_preset_runs_and_counts_what_it_did(preset: str) -> None:
-    # scale 0.02: 100 random steps and F = 200; N shrunk further to keep the test short
-    extra = {"stabilization_steps": 10} if PRESETS[preset].algo == "speq" else {}
+    # scale 0.02: 100 random steps and F = 200; N shrunk further to keep the test short (above a stop rule's lag,
+    # 10,000 x 0.02 = 200 updates, which a shorter phase could never reach)
+    lag = (PRESETS[preset].early_stopping or {}).get("lag")
+    extra = {"stabilization_steps": 10 if lag is None else 300} if PRESETS[preset].algo == "speq" else {}
     model = make_model(preset, "Pendulum-v1", scale=0.02, seed=0, batch_size=16, policy_kwargs={"net_arch": [16]}, **extra)
     model.learn(250)
     expected = dry_count(preset, 250, learning_starts=model.learning_starts, scale=0.02, **extra)

@@ -81,3 +81,23 @@ def test_user_callbacks_still_run() -> None:
     model.learn(120, callback=callback)
     assert len(calls) == 120
     assert model.n_stabilization_phases == 1
+
+
+@pytest.mark.parametrize(
+    ("attribute", "value", "message"),
+    [
+        ("stabilization_freq", 50, r"stabilization_freq must be >= train_freq steps x n_envs \(100 x 1\), got 50"),
+        ("stabilization_freq", -1, r"stabilization_freq must be an integer >= 0, got -1"),
+        ("stabilization_steps", 1.5, r"stabilization_steps must be an integer >= 0, got 1.5"),
+        ("learning_starts", -5, r"learning_starts must be an integer >= 0, got -5"),
+        ("early_stopping", {"patience": 0}, r"early_stopping.patience must be an integer >= 1, got 0"),
+        ("stabilization_impl", "quick", r"stabilization_impl must be one of \('fast', 'reference'\), got 'quick'"),
+    ],
+)
+def test_learn_checks_the_settings_it_rereads_before_any_step(attribute: str, value: object, message: str) -> None:
+    """A setting changed as an attribute takes effect at the next learn(), so learn() checks it as the constructor does."""
+    model = SPEQ("MlpPolicy", "Pendulum-v1", train_freq=100, learning_starts=10, policy_kwargs={"net_arch": [8]}, seed=0)
+    setattr(model, attribute, value)
+    with pytest.raises(ValueError, match=message):
+        model.learn(200)
+    assert model.num_timesteps == 0

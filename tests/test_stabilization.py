@@ -141,7 +141,7 @@ def test_non_finite_loss_stops_training_and_names_phase_and_update(impl: str) ->
         model.replay_buffer.rewards[5:10] = np.inf  # type: ignore[union-attr]
     model.batch_size = model.replay_buffer.size()  # every batch now holds an infinite reward
     before = snapshot(model.critic)
-    with pytest.raises(NonFiniteLossError, match=r"stabilization phase 2 at update 1 of 10"):
+    with pytest.raises(NonFiniteLossError, match=r"at update 1 of 10 in stabilization phase 2"):
         model.stabilize(10)
     assert not changed(before, model.critic)  # nothing was trained on the bad loss
 

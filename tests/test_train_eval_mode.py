@@ -98,7 +98,9 @@ def test_a_failed_phase_leaves_eval_mode_and_counts_what_it_applied(impl: str) -
     assert model.replay_buffer is not None
     model.replay_buffer.rewards[:] = np.nan  # every TD target is NaN
     before = model.critic_updates_stabilization
-    with pytest.raises(NonFiniteLossError, match=r"critic loss is nan in stabilization phase 1 at update 1 of 20"):
+    with pytest.raises(
+        NonFiniteLossError, match=r"critic loss is nan at update 1 of 20 in stabilization phase 1; training stopped"
+    ):
         model.stabilize(20)
     assert modes(model) == (False, False, True)
     assert model.critic_updates_stabilization == before and model.n_stabilization_phases == 0

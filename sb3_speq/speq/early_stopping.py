@@ -233,8 +233,10 @@ class PhaseValidation:
         """Record the metric after ``step`` updates of the phase; return whether the phase should stop."""
         start, value = time.perf_counter(), self.metric()
         if not math.isfinite(value):
-            what = f"held-out validation {self.settings.metric}"
-            raise NonFiniteLoss(value, what, f"after {step} updates", " (a non-finite reward or observation in the buffer?)")
+            raise NonFiniteLoss(
+                f"held-out validation {self.settings.metric} is {value} after {step} updates (a non-finite reward or "
+                "observation in the buffer?)"
+            )
         self.curve.append((step, value))
         s = self.settings
         eligible = step >= s.min_steps  # within the warm-up no check can be the best (to restore) or stop the phase
@@ -329,7 +331,7 @@ class ConvergenceCheck:
             earlier = self._history[0]
             change = float((values - earlier).abs().mean() / values.abs().mean().clamp_min(1e-8))
             if not math.isfinite(change):
-                raise NonFiniteLoss(change, "the critics' change on the probe batch", f"after {step} updates")
+                raise NonFiniteLoss(f"the critics' change on the probe batch is {change} after {step} updates")
             self.curve.append((step, change))
             # the first update from which every check has stayed under the tolerance
             under = change < s.tolerance

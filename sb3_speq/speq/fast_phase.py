@@ -38,6 +38,16 @@ _COMPILED: dict[str, Callable[..., th.Tensor]] = {}
 _COMPILE_FAILED: list[str] = []
 
 
+def wants_compile(setting: bool | str, device: th.device, updates: int, threshold: int) -> bool:
+    """
+    The one compile rule of the phase and the online loss: ``True`` / ``False`` as set; ``"auto"``: on CPU when
+    at least ``threshold`` updates run through the loss at a time (a phase's N, a rollout's online updates).
+    """
+    if setting == "auto":
+        return device.type == "cpu" and updates >= threshold
+    return bool(setting)
+
+
 def fast_path_unsupported(model: SPEQ) -> str | None:
     """Why :class:`FastStabilization` cannot run this model's phase (``None``: it can)."""
     buffer = model.replay_buffer

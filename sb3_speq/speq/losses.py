@@ -17,21 +17,10 @@ class NonFiniteLossError(RuntimeError):
 
 class NonFiniteLoss(Exception):
     """
-    A loss is NaN or infinite (raised before any optimizer step on it); ``train()`` and ``stabilize()`` raise it
-    to the user as :class:`NonFiniteLossError`.
-
-    :param value: the loss
-    :param what: what the loss is (``"critic loss"``, ``"held-out validation td"``)
-    :param where: where in the phase (``"at update 3 of 600"``)
-    :param note: what the user should know besides (``" (on GPU the block up to it was applied)"``)
+    A loss is NaN or infinite (raised before any optimizer step on it), its message saying which and where
+    (``"critic loss is nan at update 3 of 600"``); ``train()`` and ``stabilize()`` raise it to the user as
+    :class:`NonFiniteLossError`, with where in training.
     """
-
-    def __init__(self, value: float, what: str = "critic loss", where: str = "", note: str = ""):
-        super().__init__(value, what, where, note)
-        self.value = value
-        self.what = what
-        self.where = where
-        self.note = note
 
 
 def critic_step(
@@ -51,7 +40,7 @@ def critic_step(
     """
     value = loss.item() if check_finite else math.nan
     if check_finite and not math.isfinite(value):
-        raise NonFiniteLoss(value)
+        raise NonFiniteLoss(f"critic loss is {value}")
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     optimizer.step()

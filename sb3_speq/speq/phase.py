@@ -14,7 +14,7 @@ from stable_baselines3.common.logger import Logger
 
 from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq.early_stopping import PhaseCheck, ValidationStats, phase_check
-from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES, FastStabilization, fast_path_unsupported
+from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES, FastStabilization, fast_path_unsupported, wants_compile
 from sb3_speq.speq.losses import NonFiniteLoss, critic_step
 
 if TYPE_CHECKING:
@@ -174,9 +174,7 @@ class Phase:
         #: why the fast path cannot run this phase (``None``: it runs, or the reference path was asked for)
         self.fallback = fast_path_unsupported(model) if model.stabilization_impl == "fast" else None
         self.fast_path = model.stabilization_impl == "fast" and self.fallback is None
-        compile_setting = model.stabilization_compile
-        auto = compile_setting == "auto" and self.device.type == "cpu" and n_updates >= COMPILE_MIN_UPDATES
-        self.compile = compile_setting is True or auto
+        self.compile = wants_compile(model.stabilization_compile, self.device, n_updates, COMPILE_MIN_UPDATES)
         #: updates applied so far, counted even when the phase stops on an error or Ctrl-C
         self.applied = 0
         self.losses = th.full((n_updates,), math.nan, device=self.device)
@@ -248,13 +246,13 @@ class Phase:
                     else:
                         self.losses[i] = reference_update(self.model, check_finite, self.stabilization_updates, positions)
                 except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
-                    raise NonFiniteLoss(error.value, where=f"at update {i + 1} of {n}") from None
+                    raise NonFiniteLoss(f"{error} at update {i + 1} of {n}") from None
                 self.applied += 1
             block_losses = self.losses[done : done + block].cpu().numpy()
             bad = np.flatnonzero(~np.isfinite(block_losses))
             if bad.size > 0:  # on GPU: the block up to the bad update was applied
                 where = f"at update {done + int(bad[0]) + 1} of {n}"
-                raise NonFiniteLoss(float(block_losses[bad[0]]), where=where, note=" (on GPU the block up to it was applied)")
+                raise NonFiniteLoss(f"critic loss is {block_losses[bad[0]]} {where} (on GPU the block up to it was applied)")
             done += block
             if pbar is not None:
                 pbar.update(block)

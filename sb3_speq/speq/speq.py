@@ -31,6 +31,7 @@ from sb3_speq.speq.fast_phase import (
     fast_path_unsupported,
     row_loss_unsupported,
     transition_rows,
+    wants_compile,
 )
 from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_step, target_subset, td_target
 from sb3_speq.speq.phase import Phase, PhaseStats
@@ -223,6 +224,11 @@ class SPEQ(SAC):
         if _init_setup_model:
             self._setup_model()
 
+    def _check_settings(self) -> None:
+        """The constructor's checks of every setting (``early_stopping`` parsed), also run by each ``learn()``."""
+        self.early_stopping = EarlyStopping.parse(self.early_stopping)
+        check_settings(vars(self), SPEQPolicy)
+
     def _schedule_settings(self) -> tuple[int, int, int]:
         return self.stabilization_freq, self.learning_starts, self.stabilization_steps
 
@@ -265,22 +271,14 @@ class SPEQ(SAC):
         ``"none"``).
         """
         fallback = fast_path_unsupported(self) if self.stabilization_impl == "fast" else None
-        compile_setting = self.stabilization_compile
-        auto = self.device.type == "cpu" and self.stabilization_steps >= COMPILE_MIN_UPDATES
-        row_loss = self._row_loss
-        if row_loss is not None:
-            online = row_loss.compiled
-        else:
-            # gradient_steps=-1: as many updates as env steps in the rollout (SB3)
-            rollout = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else 1
-            per_rollout = self.gradient_steps if self.gradient_steps > 0 else rollout * self.n_envs
-            online = self._online_compile_wanted(per_rollout) and row_loss_unsupported(self) is None
         sampler = MaskSampler(self.policy.dropout_rate, self.policy.dropout_method)
         return {
             "phase_path": "fast" if self.stabilization_impl == "fast" and fallback is None else "reference",
             "phase_fallback": fallback,
-            "phase_compile": compile_setting is True or (compile_setting == "auto" and auto),
-            "online_compile": bool(online),
+            "phase_compile": wants_compile(
+                self.stabilization_compile, self.device, self.stabilization_steps, COMPILE_MIN_UPDATES
+            ),
+            "online_compile": self._row_loss is not None and self._row_loss.compiled,
             "dropout_method": "none" if sampler.p == 0.0 else ("sparse" if sampler.sparse(self.device) else "torch"),
         }
 
@@ -296,7 +294,6 @@ class SPEQ(SAC):
         optimizers = [self.actor.optimizer, self.critic.optimizer, self.ent_coef_optimizer]
         self._update_learning_rate([optimizer for optimizer in optimizers if optimizer is not None])
         logs: dict[str, list[float]] = {"ent_coef": [], "critic_loss": [], "actor_loss": [], "ent_coef_loss": []}
-        row_loss = self._online_row_loss(gradient_steps)
         for gradient_step in range(gradient_steps):
             replay_data = self.replay_buffer.sample(batch_size, env=self._vec_normalize_env)  # type: ignore[union-attr]
             polyak = gradient_step % self.target_update_interval == 0
@@ -305,15 +302,16 @@ class SPEQ(SAC):
                 if self.use_sde:
                     self.actor.reset_noise()
                 logs["ent_coef"].append(self.current_ent_coef().item())
-                loss = self._critic_loss(replay_data, row_loss)
+                loss = self._critic_loss(replay_data, self._row_loss)
                 try:
                     value = critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
                 except NonFiniteLoss as error:
-                    raise NonFiniteLossError(f"online critic loss is {error.value} at timestep {self.num_timesteps}") from None
+                    raise NonFiniteLossError(f"online {error} at timestep {self.num_timesteps}") from None
                 logs["critic_loss"].append(value)
                 self.critic_updates_online += 1
                 if self.critic_updates_online % self.policy_delay == 0:
                     self._actor_update(replay_data, logs)
+                    self.actor_updates += 1
                 if polyak:
                     polyak_update(self.batch_norm_stats, self.batch_norm_stats_target, 1.0)
 
@@ -324,24 +322,24 @@ class SPEQ(SAC):
                 self.logger.record(f"train/{key}", np.mean(values))
         self._record_counters()
 
-    def _online_row_loss(self, gradient_steps: int) -> RowCriticLoss | None:
-        """The compiled online critic loss if ``online_compile`` asks for it (made once), else ``None``."""
-        wanted = self._online_compile_wanted(gradient_steps)
-        if not wanted or self._row_loss is not None:
-            return self._row_loss if wanted else None
+    def _choose_online_loss(self) -> None:
+        """
+        The online critic loss, chosen once per setup and ``learn()``: the compiled :class:`RowCriticLoss` where
+        ``online_compile`` asks for it and the model allows it (``_row_loss``), else SB3's eager loss (``None``).
+        """
+        # gradient_steps=-1: as many updates as env steps in the rollout (SB3)
+        rollout = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else 1
+        per_rollout = (self.gradient_steps if self.gradient_steps > 0 else rollout * self.n_envs) * self.sample_reuse
+        if not wants_compile(self.online_compile, self.device, per_rollout, ONLINE_COMPILE_MIN_UPDATES):
+            self._row_loss = None
+            return
         reason = row_loss_unsupported(self)
         if reason is not None:
             if self.online_compile is True:
                 warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
-            return None
-        self._row_loss = RowCriticLoss(self, compile=True)
-        return self._row_loss
-
-    def _online_compile_wanted(self, gradient_steps: int) -> bool:
-        """Whether ``online_compile`` asks for the compiled online loss in a rollout of ``gradient_steps`` updates."""
-        if self.online_compile == "auto":
-            return self.device.type == "cpu" and gradient_steps * self.sample_reuse >= ONLINE_COMPILE_MIN_UPDATES
-        return bool(self.online_compile)
+            self._row_loss = None
+        elif self._row_loss is None:
+            self._row_loss = RowCriticLoss(self, compile=True)
 
     def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
         """
@@ -365,7 +363,10 @@ class SPEQ(SAC):
         return losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
 
     def _actor_update(self, replay_data: ReplayBufferSamples, logs: dict[str, list[float]] | None = None) -> None:
-        """One SAC actor update and, when alpha is learned, one entropy-coefficient update; losses go to ``logs``."""
+        """
+        One SAC actor update and, when alpha is learned, one entropy-coefficient update; losses go to ``logs``. The
+        caller counts it (``train()`` online, ``stabilize()`` for a phase's).
+        """
         logs = {"actor_loss": [], "ent_coef_loss": []} if logs is None else logs
         ent_coef = self.current_ent_coef()
         actions_pi, log_prob = self.actor.action_log_prob(replay_data.observations)
@@ -385,7 +386,6 @@ class SPEQ(SAC):
         # the actor's gradients only: SB3 computes the critics' and then discards them
         actor_loss.backward(inputs=self._actor_params)
         self.actor.optimizer.step()
-        self.actor_updates += 1
 
     def stabilize(self, n_updates: int, progress_bar: bool = False) -> PhaseStats:
         """
@@ -412,11 +412,12 @@ class SPEQ(SAC):
         try:
             stats = phase.run()
         except NonFiniteLoss as error:
-            where = f"in stabilization phase {phase.number} {error.where}"
-            raise NonFiniteLossError(f"{error.what} is {error.value} {where}; training stopped{error.note}") from None
-        finally:  # what was applied counts, even on an error or Ctrl-C
+            raise NonFiniteLossError(f"{error} in stabilization phase {phase.number}; training stopped") from None
+        finally:  # what was applied counts, even on an error or Ctrl-C: the phase's updates, of the kinds it makes
             if self.stabilization_updates != "actor":
                 self.critic_updates_stabilization += phase.applied
+            if self.stabilization_updates != "critic":
+                self.actor_updates += phase.applied
         self.n_stabilization_phases += 1
         stats.record(self.logger)
         self._record_counters()
@@ -465,7 +466,12 @@ class SPEQ(SAC):
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfSPEQ:
-        # F, learning_starts or N set as attributes since the last learn() count from now
+        # F, learning_starts, N or any setting set as an attribute since the constructor: checked as it checks them,
+        # before any step; the schedule's settings count from now
+        self._check_settings()
+        if self.env is not None:
+            self._check_schedule(self.env)
+        self._choose_online_loss()
         self.phase_schedule.reschedule(*self._schedule_settings(), self.num_timesteps)
         if reset_num_timesteps:
             # a new run counts from step 0 (as SB3 is about to); a phase owed when the last run stopped (a
@@ -494,8 +500,7 @@ class SPEQ(SAC):
 
     def _setup_model(self) -> None:
         # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
-        self.early_stopping = EarlyStopping.parse(self.early_stopping)
-        check_settings(vars(self), SPEQPolicy)
+        self._check_settings()
         settings = self._schedule_settings()
         if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
             self.phase_schedule = PhaseSchedule(*settings, ran=phases_due(self.num_timesteps, *settings))
@@ -509,6 +514,7 @@ class SPEQ(SAC):
         self._phase_progress_bar = False
         self._warned_fallback = False
         self._row_loss = None
+        self._choose_online_loss()
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
             # SB3's Adam for log(alpha), as one fused kernel (same update rule)
             self.ent_coef_optimizer = th.optim.Adam([self.log_ent_coef], lr=self.lr_schedule(1), fused=True)
