@@ -143,7 +143,7 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
     th.manual_seed(args.seed)
     rng = np.random.default_rng(args.seed)
     buffer = model.replay_buffer
-    pos = rng.integers(0, buffer.pos if not buffer.full else buffer.buffer_size, size=PROBE_SIZE)
+    pos = rng.integers(0, buffer.size(), size=PROBE_SIZE)
     data = transitions(buffer, pos, np.zeros_like(pos))
     probe = (obs_as_tensor(data["obs"], model.device), th.as_tensor(data["actions"], device=model.device).float())
     history = [probe_values(model, probe)]  # the probe values at every check, for the lagged changes

@@ -1,6 +1,6 @@
 """
 ``reproduce.py run --ray``: a real two-node Ray cluster on this machine (a head and a worker node, each a
-raylet process of its own with 1 CPU), four tiny runs on it, then the worker node killed mid-run.
+raylet process of its own with 1 CPU), six tiny runs on it (SAC, CrossQ and SPEQ, two seeds), then the worker node killed mid-run.
 """
 
 from __future__ import annotations
@@ -105,7 +105,7 @@ def test_six_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_path
         check=False,
     )
     assert report.returncode == 0 and "| speq+small | Pendulum-v1 | 2 | 1.0 |" in report.stdout, report.stderr[-2000:]
-    # everything is done: a second run skips all four without starting Ray
+    # everything is done: a second run skips all six without starting Ray
     again = subprocess.run(
         [*RUN, *TINY, "--out", str(ray_out), "--ray", cluster.address],
         capture_output=True,
@@ -113,10 +113,10 @@ def test_six_runs_on_two_nodes_equal_the_runs_without_ray(cluster: Any, tmp_path
         timeout=300,
         check=False,
     )
-    assert again.stdout.count("(done)") == 4 and "Ray cluster" not in again.stdout
+    assert again.stdout.count("(done)") == 6 and "Ray cluster" not in again.stdout
 
 
-@pytest.mark.slow  # about a minute; the default run keeps the four-run test of the same cluster
+@pytest.mark.slow  # about a minute; the default run keeps the six-run test of the same cluster
 def test_a_run_whose_node_dies_is_retried_on_the_other_node(cluster: Any, tmp_path: Path) -> None:
     # runs long enough to be killed in their middle: 600 env steps, an evaluation every 20
     settings = ["--seeds", "0", "1", "--systems", "sac", "--steps", "600", "--scale", "0.02", "--eval-episodes", "1"]

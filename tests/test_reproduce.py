@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib
 import json
 import re
 import signal
@@ -10,6 +11,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -25,6 +27,13 @@ def harness(*args: str) -> subprocess.CompletedProcess:
     result = subprocess.run(command, capture_output=True, text=True, timeout=900, check=False)
     assert result.returncode == 0, result.stderr[-3000:]
     return result
+
+
+def harness_module(name: str) -> Any:
+    """A module of ``benchmarks/harness`` (the package behind reproduce.py), imported as the script imports it."""
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
+    return importlib.import_module(f"harness.{name}")
 
 
 def rows(path: Path) -> list[dict[str, str]]:
@@ -195,11 +204,7 @@ def test_a_checkpoint_keeps_the_evaluation_envs_random_state(tmp_path: Path) -> 
     """After a resume the evaluation episodes start where the uninterrupted run's would, not from the seed."""
     import gymnasium as gym
 
-    sys.path.insert(0, str(ROOT / "benchmarks"))
-    try:
-        import reproduce
-    finally:
-        sys.path.remove(str(ROOT / "benchmarks"))
+    run = harness_module("run")
     from sb3_speq import SPEQ
 
     model = SPEQ("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, learning_starts=10, seed=0)
@@ -208,11 +213,11 @@ def test_a_checkpoint_keeps_the_evaluation_envs_random_state(tmp_path: Path) -> 
     eval_env.reset(seed=0)
     for _ in range(3):  # evaluations so far
         eval_env.reset()
-    reproduce.save_checkpoint(tmp_path / "ckpt", model, {"rows": []}, eval_env)
+    run.save_checkpoint(tmp_path / "ckpt", model, {"rows": []}, eval_env)
     expected = eval_env.reset()[0]
     fresh = gym.make("Pendulum-v1")
     fresh.reset(seed=0)  # as train_run makes it again before a resume
-    reproduce.load_checkpoint(tmp_path / "ckpt", model, "cpu", fresh)
+    run.load_checkpoint(tmp_path / "ckpt", model, "cpu", fresh)
     np.testing.assert_array_equal(fresh.reset()[0], expected)
 
 
@@ -454,31 +459,21 @@ def test_the_phase_variants_are_compared_per_seed(tmp_path: Path) -> None:
 
 
 def test_the_iqm_bootstrap_resamples_seeds_within_each_env() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
-    assert spec is not None and spec.loader is not None
-    reproduce = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(reproduce)
+    stats = harness_module("stats")
     # every env keeps its three seeds in each resample, so the mean over envs A (all 0) and B (all 1) is 0.5
     # in every resample; pooled, a resample could draw six runs of one env
     groups = [np.zeros(3), np.ones(3)]
-    assert reproduce.bootstrap_ci(groups, np.mean) == (0.5, 0.5)
-    lo, hi = reproduce.bootstrap_ci([np.concatenate(groups)], np.mean)
+    assert stats.bootstrap_ci(groups, np.mean) == (0.5, 0.5)
+    lo, hi = stats.bootstrap_ci([np.concatenate(groups)], np.mean)
     assert lo < 0.3 and hi > 0.7
-    assert np.isnan(reproduce.sample_std([1.0])) and reproduce.sample_std([1.0, 3.0]) == np.sqrt(2.0)
+    assert np.isnan(stats.sample_std([1.0])) and stats.sample_std([1.0, 3.0]) == np.sqrt(2.0)
 
 
 def test_tagged_variants_are_ordered_by_name_whatever_the_hash_seed() -> None:
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "benchmarks" / "reproduce.py")
-    assert spec is not None and spec.loader is not None
-    reproduce = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(reproduce)
+    records = harness_module("records")
     # the paper's systems in the paper's order, then the variants by name (not by a set's iteration order)
     systems = {"speq_adaptive+warmup35k", "speq", "speq+n25k", "sac", "droq"}
-    ranked = sorted(systems, key=reproduce.system_rank)
+    ranked = sorted(systems, key=records.system_rank)
     assert ranked == ["sac", "droq", "speq", "speq+n25k", "speq_adaptive+warmup35k"]
 
 

@@ -154,7 +154,7 @@ class PhaseValidation:
         start = time.perf_counter()
         buffer = self.model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
-        filled = buffer.buffer_size if buffer.full else buffer.pos
+        filled = buffer.size()
         drawable = np.arange(filled)
         if buffer.full and buffer.optimize_memory_usage:  # SB3 never samples pos: its next observation is overwritten
             drawable = np.delete(drawable, buffer.pos)
@@ -299,7 +299,7 @@ class ConvergenceCheck:
         self.n_updates = n_updates
         buffer = model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
-        filled = buffer.buffer_size if buffer.full else buffer.pos
+        filled = buffer.size()
         pos = np.random.randint(0, filled, size=min(PROBE_SIZE, filled * buffer.n_envs))
         env = np.random.randint(0, buffer.n_envs, size=len(pos))
         data = transitions(buffer, pos, env, model._vec_normalize_env)

@@ -204,7 +204,7 @@ class FastStabilization:
         buffer = model.replay_buffer
         assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
         self.n_envs = buffer.n_envs
-        self.upper_bound = buffer.buffer_size if buffer.full else buffer.pos
+        self.upper_bound = buffer.size()
         self.table, self.widths = self._freeze(model, buffer)
         self._positions: dict[int, th.Tensor] = {}
 
