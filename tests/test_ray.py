@@ -1,6 +1,7 @@
 """
 ``reproduce.py run --ray``: a real two-node Ray cluster on this machine (a head and a worker node, each a
-raylet process of its own with 1 CPU), six tiny runs on it (SAC, CrossQ and SPEQ, two seeds), then the worker node killed mid-run.
+raylet process of its own with 1 CPU), six tiny runs on it (SAC, CrossQ and SPEQ, two seeds), then the
+worker node killed mid-run.
 """
 
 from __future__ import annotations
