@@ -109,13 +109,13 @@ def test_load_with_an_env_checks_the_saved_schedule(tmp_path: Path) -> None:
 
 
 def test_every_multiple_of_f_crossed_runs_a_phase() -> None:
-    # F = 2 with 5 envs: each step crosses 2 or 3 multiples of F (the check in __init__ forbids this
-    # configuration; the schedule still counts right when F changes under it)
+    # F = 5 with 5 envs, set under the model after its construction: each step crosses one multiple of F
+    # (a smaller F, which a step would cross several times, is refused by learn() as by the constructor)
     model = SPEQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=5), **tiny_kwargs(stabilization_freq=100))
-    model.stabilization_freq, model.stabilization_steps = 2, 1
+    model.stabilization_freq, model.stabilization_steps = 5, 1
     model.learn(100)
     assert model.num_timesteps == 100
-    assert model.n_stabilization_phases == len([k for k in range(1, 51) if 2 * k >= model.learning_starts])
+    assert model.n_stabilization_phases == len([k for k in range(1, 21) if 5 * k >= model.learning_starts])
 
 
 class StopAt(BaseCallback):

@@ -133,6 +133,7 @@ def test_compiled_online_update_computes_what_the_eager_one_does() -> None:
     for compiled in (False, True):
         restore()
         model.online_compile = compiled
+        model._choose_online_loss()  # as learn() does when it starts
         np.random.seed(4)
         th.manual_seed(4)
         model.train(gradient_steps=20, batch_size=model.batch_size)
