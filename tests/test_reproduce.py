@@ -538,3 +538,22 @@ def test_status_of_an_empty_folder_and_a_save_model_path_that_is_a_file(tmp_path
     (tmp_path / "a_file").write_text("x")
     error = refused("run", "--systems", "sac", *COMMON, "--save-model", str(tmp_path / "a_file"), "--out", str(tmp_path))
     assert "--save-model:" in error and "is a file, not a folder" in error and not (tmp_path / "runs").exists()
+
+
+def test_differences_carry_welchs_interval_beside_the_bootstrap(tmp_path: Path) -> None:
+    """Three seeds a side: the percentile bootstrap can exclude 0 where Welch's t interval, which covers, does not."""
+    scores = {"speq": [1_000.0, 2_500.0, 3_000.0], "sac": [500.0, 800.0, 650.0]}
+    write_runs(
+        tmp_path, {(s, "A-v0", seed): [(100, 10, v, 0)] for s, values in scores.items() for seed, v in enumerate(values)}
+    )
+    harness("report", "--out", str(tmp_path))
+    row = next(line for line in (tmp_path / "table1.md").read_text().splitlines() if "both: speq - sac" in line)
+    cells = [cell.strip() for cell in row.strip().strip("|").split("|")]
+    bootstrap, welch = (cell.strip("[]").split(", ") for cell in cells[3:5])
+    from scipy import stats
+
+    expected = stats.ttest_ind(scores["speq"], scores["sac"], equal_var=False).confidence_interval(0.95)
+    low, high = (float(v.replace(",", "")) for v in welch)
+    assert low == pytest.approx(expected.low, abs=0.06) and high == pytest.approx(expected.high, abs=0.06)
+    assert low < 0 < high
+    assert float(bootstrap[0].replace(",", "")) > 0  # the bootstrap's claim is stronger than three seeds allow

@@ -35,6 +35,19 @@ def difference_ci(a: np.ndarray, b: np.ndarray, n_boot: int = 2_000, seed: int =
     return float(np.percentile(stats, 2.5)), float(np.percentile(stats, 97.5))
 
 
+def welch_ci(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    """
+    Welch's 95% t interval for ``mean(a) - mean(b)`` (unequal variances, Welch-Satterthwaite degrees of freedom):
+    with three seeds a side it is wide where the percentile bootstrap, which under-covers there, is narrow.
+    """
+    from scipy import stats
+
+    if np.var(a) == 0.0 and np.var(b) == 0.0:  # no spread on either side: the difference itself
+        return float(np.mean(a) - np.mean(b)), float(np.mean(a) - np.mean(b))
+    interval = stats.ttest_ind(a, b, equal_var=False).confidence_interval(0.95)
+    return float(interval.low), float(interval.high)
+
+
 def sample_std(values: Any) -> float:
     """The sample standard deviation (ddof = 1) of every +- here; nan for fewer than two values."""
     values = np.asarray(values, dtype=float)

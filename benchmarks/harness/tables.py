@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.records import CLAIM, ORDER, PAPER_RATIOS, load_phases, phase_updates, system_rank
-from harness.stats import bootstrap_ci, difference_ci, iqm, mean_std, sample_std
+from harness.stats import bootstrap_ci, difference_ci, iqm, mean_std, sample_std, welch_ci
 
 
 def phase_variant_table(final: dict[tuple[str, str, int], dict]) -> list[str]:
@@ -104,21 +104,28 @@ def differences_table(final: dict[tuple[str, str, int], dict], both: list[str]) 
             if scores.get((a, e)) and scores.get((b, e)):
                 x, y = np.array(scores[(a, e)]), np.array(scores[(b, e)])
                 single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
-                if single:  # a bootstrap over one run would hide that side's spread
-                    interval = f"none: one seed of {' and '.join(single)}"
+                if single:  # an interval over one run would hide that side's spread
+                    interval = welch = f"none: one seed of {' and '.join(single)}"
                 else:
                     lo, hi = difference_ci(x, y)
                     interval = f"[{lo:,.1f}, {hi:,.1f}]"
-                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | {interval} |")
+                    lo, hi = welch_ci(x, y)
+                    welch = f"[{lo:,.1f}, {hi:,.1f}]"
+                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | {interval} | {welch} |")
     if differences:
         against = ", and SPEQ against DroQ" if both else ""  # named only where DroQ's runs are in the table
         lines += [
             "",
-            f"What the phases and the critics add{against} (difference of mean scores, 95% bootstrap interval, "
-            "seeds resampled within each system):",
+            f"What the phases and the critics add{against} (difference of mean scores; 95% intervals: the percentile "
+            "bootstrap, seeds resampled within each system, which under-covers with three seeds a side, and Welch's t, "
+            "which does not assume equal spreads; an interval that holds 0 means the two cannot be told apart):",
             "",
         ]
-        lines += ["| env | difference | mean | 95% interval |", "|---|---|---|---|", *differences]
+        lines += [
+            "| env | difference | mean | 95% bootstrap interval | 95% Welch t interval |",
+            "|---|---|---|---|---|",
+            *differences,
+        ]
     return lines
 
 
