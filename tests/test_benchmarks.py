@@ -186,3 +186,25 @@ def test_the_study_lists_the_settings_that_stop_after_the_returns_plateau(tmp_pa
     assert "| 0.06 |" not in "\n".join(chosen), stdout
     # the control: the fixed N that reaches the plateau (200 updates here, fewer than any rule that qualifies)
     assert "| fixed N (no rule) | | | 200 | 200 |" in stdout, stdout
+
+
+def test_render_agent_writes_a_labelled_gif_of_the_episode_it_scores(tmp_path: Path) -> None:
+    import gymnasium as gym
+    from PIL import Image
+
+    from sb3_speq import SPEQ
+
+    model = SPEQ("MlpPolicy", "Pendulum-v1", learning_starts=50, policy_kwargs={"net_arch": [8]}, seed=0)
+    model.learn(100)
+    model.save(tmp_path / "pendulum")
+    out = tmp_path / "pendulum.gif"
+    args = ["--env", "Pendulum-v1", "--out", str(out), "--max-steps", "40", "--every", "2", "--seed", "3"]
+    stdout = _run("benchmarks/render_agent.py", str(tmp_path / "pendulum.zip"), *args)
+    env, total = gym.make("Pendulum-v1"), 0.0
+    obs, _ = env.reset(seed=3)
+    for _ in range(40):  # the same deterministic episode, scored without rendering
+        obs, reward, *_ = env.step(model.predict(obs, deterministic=True)[0])
+        total += float(reward)
+    assert f"return {total:,.0f} in 40 steps (episode seed 3); trained 100 env steps; 20 frames" in stdout, stdout
+    gif = Image.open(out)
+    assert gif.n_frames == 20 and out.stat().st_size < 2_000_000

@@ -1,0 +1,109 @@
+"""
+One deterministic episode of a saved model as an animated GIF, labelled with its return, seed and env steps.
+
+    # a run's final model, saved by `reproduce.py run --save-model DIR`
+    python benchmarks/render_agent.py DIR/speq__Hopper-v5__0.zip --env Hopper-v5 --out docs/img/speq_hopper.gif
+
+MuJoCo renders without a display through EGL (``MUJOCO_GL=egl``, set here unless already set). Frames are
+taken every ``--every`` env steps and shrunk to ``--width`` pixels, so that a 1,000-step episode stays under
+about 2 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium as gym
+import numpy as np
+from PIL import Image, ImageDraw
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from sb3_speq.presets import ENGINES
+
+
+def load_any(path: Path) -> BaseAlgorithm:
+    """The saved model at ``path``, whichever of the harness's engines (SPEQ, SB3 SAC, CrossQ) saved it."""
+    errors = []
+    for engine in ENGINES.values():
+        try:
+            return engine.load(path, device="cpu")
+        except (ValueError, KeyError, TypeError) as error:  # another engine's file: its policy class differs
+            errors.append(f"{engine.__name__}: {error}")
+    raise SystemExit(f"{path}: not a model of {', '.join(e.__name__ for e in ENGINES.values())} ({'; '.join(errors)})")
+
+
+def episode_frames(
+    model: BaseAlgorithm, env_id: str, seed: int, every: int, width: int, max_steps: int, env_kwargs: dict
+) -> tuple[list[Image.Image], float, int]:
+    """The frames of one deterministic episode (every ``every`` steps), its return and its length."""
+    env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
+    obs, _ = env.reset(seed=seed)
+    frames: list[Image.Image] = []
+    total, steps, done = 0.0, 0, False
+    while not done and steps < max_steps:
+        if steps % every == 0:
+            frame = Image.fromarray(np.asarray(env.render()))
+            frames.append(frame.resize((width, round(frame.height * width / frame.width))))
+        action, _ = model.predict(obs, deterministic=True)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        total, steps, done = total + float(reward), steps + 1, terminated or truncated
+    env.close()
+    return frames, total, steps
+
+
+def label(frames: list[Image.Image], text: str) -> list[Image.Image]:
+    """``text`` written into the top left corner of every frame, dark on a light band."""
+    out = []
+    for frame in frames:
+        frame = frame.convert("RGB")
+        draw = ImageDraw.Draw(frame)
+        box = draw.multiline_textbbox((4, 4), text)
+        draw.rectangle((0, 0, box[2] + 4, box[3] + 4), fill=(245, 245, 245))
+        draw.multiline_text((4, 4), text, fill=(20, 20, 20))
+        out.append(frame)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("model", type=Path, help="a saved model (.zip)")
+    parser.add_argument("--env", required=True, help="the env id it was trained on")
+    parser.add_argument("--out", type=Path, required=True, help="the GIF to write")
+    parser.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
+    parser.add_argument("--every", type=int, default=4, help="keep one frame every this many env steps")
+    parser.add_argument("--width", type=int, default=320, help="frame width in pixels")
+    parser.add_argument("--max-steps", type=int, default=1_000)
+    parser.add_argument("--fps", type=int, default=25)
+    parser.add_argument("--title", default=None, help="the label's first words (default: the model's file name)")
+    parser.add_argument("--env-set", nargs="*", default=[], metavar="KEY=VALUE", help="gym.make arguments (Python literals)")
+    args = parser.parse_args()
+    for flag in ("every", "width", "max_steps", "fps"):
+        if getattr(args, flag) < 1:
+            parser.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
+    if not args.model.is_file():
+        parser.error(f"model: no file {args.model}")
+    import ast
+
+    env_kwargs = {}
+    for pair in args.env_set:
+        key, _, value = pair.partition("=")
+        env_kwargs[key] = ast.literal_eval(value)
+    model = load_any(args.model)
+    frames, total, steps = episode_frames(model, args.env, args.seed, args.every, args.width, args.max_steps, env_kwargs)
+    title = args.title or args.model.stem
+    text = (
+        f"{title}\nreturn {total:,.0f} in {steps} steps (episode seed {args.seed})\ntrained {model.num_timesteps:,} env steps"
+    )
+    frames = label(frames, text)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    frames[0].save(args.out, save_all=True, append_images=frames[1:], duration=round(1000 / args.fps), loop=0, optimize=True)
+    size = args.out.stat().st_size
+    print(f"{text.replace(chr(10), '; ')}; {len(frames)} frames, {size / 1e6:.2f} MB -> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
