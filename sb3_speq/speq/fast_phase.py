@@ -250,6 +250,10 @@ class FastStabilization:
             picks = self._positions[id(positions)][picks]
         return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
 
+    def step(self, check_finite: bool = True, positions: np.ndarray | None = None) -> th.Tensor:
+        """One update on a uniform mini-batch of the buffer (or of its ``positions``); returns the loss."""
+        return self.update(self.sample_indices(positions), check_finite)
+
     def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
         """One critic update on the frozen buffer's rows ``indices`` (:func:`~sb3_speq.speq.phase.reference_update`'s)."""
         loss = self.loss(self.table.index_select(0, indices), self.widths, self.ent_coef)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -185,37 +187,43 @@ class Phase:
         bias_before = q_bias(model)
         start = time.perf_counter()
         fast: FastStabilization | None = None
-        validation: PhaseCheck | None = None
         pbar = None
-        try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), the modes are reset below
-            model.policy.set_training_mode(True)
-            model.critic_target.set_training_mode(model.policy.target_dropout)
-            if self.stabilization_updates == "critic":
-                model.actor.set_training_mode(False)
-            if self.progress_bar:
-                from tqdm.rich import tqdm
-
-                pbar = tqdm(total=self.n_updates, desc=f"stabilization {self.number}", leave=False)
-            fast = FastStabilization(model, compile=self.compile) if self.fast_path else None
-            if self.early_stopping is not None:
-                validation = phase_check(model, self.early_stopping, self.n_updates)
-                validation.check(0)
-            done = self._updates(fast, validation, pbar)
-            validation_stats = validation.finish(done) if validation is not None else None
+        try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), nothing stays attached
+            with update_modes(model, critic_only=self.stabilization_updates == "critic"):
+                pbar = self._progress_bar()
+                fast = FastStabilization(model, compile=self.compile) if self.fast_path else None
+                check = phase_check(model, self.early_stopping, self.n_updates) if self.early_stopping else None
+                if check is not None:
+                    check.check(0)
+                done = self._updates(fast, check, pbar)
+                validation = check.finish(done) if check is not None else None
         finally:
-            if fast is not None:  # nothing left attached to the modules
+            if fast is not None:
                 fast.optimizer.zero_grad(set_to_none=True)
             if pbar is not None:
                 pbar.close()
-            model.policy.set_training_mode(False)
-        seconds = time.perf_counter() - start
-        bias_after = q_bias(model)
+        compiled = fast is not None and fast.compiled  # compilation can fail and fall back
+        return self._stats(done, time.perf_counter() - start, compiled, bias_before, validation)
+
+    def _progress_bar(self) -> Any:
+        """A progress bar over the phase's updates, if asked for."""
+        if not self.progress_bar:
+            return None
+        from tqdm.rich import tqdm
+
+        return tqdm(total=self.n_updates, desc=f"stabilization {self.number}", leave=False)
+
+    def _stats(
+        self, done: int, seconds: float, compiled: bool, bias_before: dict[str, float], validation: ValidationStats | None
+    ) -> PhaseStats:
+        """What the phase did, its losses averaged over the first and the last windows of its updates."""
+        bias_after = q_bias(self.model)
         window = max(min(LOSS_WINDOW, done // 2), 1)
         losses = self.losses[:done].cpu().numpy()
         return PhaseStats(
             updates=done,
             seconds=seconds,
-            compiled=fast is not None and fast.compiled,  # compilation can fail and fall back
+            compiled=compiled,
             critic_loss_start=float(losses[:window].mean()),
             critic_loss_end=float(losses[-window:].mean()),
             q_bias_before=bias_before["bias"],
@@ -224,40 +232,58 @@ class Phase:
             normalized_q_bias_after=bias_after["normalized_bias"],
             mc_return=bias_after["mc_return"],
             q_bias_states=int(bias_after["n_states"]),
-            validation=validation_stats,
+            validation=validation,
         )
 
-    def _updates(self, fast: FastStabilization | None, validation: PhaseCheck | None, pbar: Any) -> int:
-        """The update loop, in blocks that end at each validation check; returns the updates made."""
+    def _updates(self, fast: FastStabilization | None, check: PhaseCheck | None, pbar: Any) -> int:
+        """The update loop: N updates, a stop rule's check every ``check_freq`` and at N; returns the updates made."""
         n = self.n_updates
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
-        # on GPU that would synchronise every update, so losses stay on the device, checked per block.
+        # on GPU that would synchronise every update, so losses stay on the device, read once per block.
         check_finite = self.device.type == "cpu"
-        positions = validation.train_positions if validation is not None else None  # held out of every batch
-        check_freq = validation.settings.check_freq if validation is not None else n
-        done = 0
-        next_check = min(check_freq, n)
-        while done < n:
-            block = min(BLOCK, n - done, next_check - done)
-            for i in range(done, done + block):
-                try:
-                    if fast is not None:
-                        self.losses[i] = fast.update(fast.sample_indices(positions), check_finite)
-                    else:
-                        self.losses[i] = reference_update(self.model, check_finite, self.stabilization_updates, positions)
-                except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
-                    raise NonFiniteLoss(f"{error} at update {i + 1} of {n}") from None
-                self.applied += 1
-            block_losses = self.losses[done : done + block].cpu().numpy()
-            bad = np.flatnonzero(~np.isfinite(block_losses))
-            if bad.size > 0:  # on GPU: the block up to the bad update was applied
-                where = f"at update {done + int(bad[0]) + 1} of {n}"
-                raise NonFiniteLoss(f"critic loss is {block_losses[bad[0]]} {where} (on GPU the block up to it was applied)")
-            done += block
-            if pbar is not None:
-                pbar.update(block)
-            if validation is not None and done == next_check:
-                next_check = min(next_check + check_freq, n)
-                if validation.check(done):
-                    break
-        return done
+        positions = check.train_positions if check is not None else None  # held out of every batch
+        check_freq = check.settings.check_freq if check is not None else n
+        if fast is not None:  # the update, chosen once
+            update = functools.partial(fast.step, check_finite, positions)
+        else:
+            update = functools.partial(reference_update, self.model, check_finite, self.stabilization_updates, positions)
+        read = 0  # the updates whose losses were read
+        for done in range(1, n + 1):
+            try:
+                self.losses[done - 1] = update()
+            except NonFiniteLoss as error:  # on CPU: raised before the bad update's step
+                raise NonFiniteLoss(f"{error} at update {done} of {n}") from None
+            self.applied += 1
+            checked = done % check_freq == 0 or done == n
+            if checked or done - read == BLOCK:
+                self._read_losses(read, done)
+                if pbar is not None:
+                    pbar.update(done - read)
+                read = done
+            if check is not None and checked and check.check(done):
+                return done
+        return n
+
+    def _read_losses(self, start: int, end: int) -> None:
+        """Raise on the first non-finite loss of updates ``start`` to ``end`` (on GPU the block up to it was applied)."""
+        losses = self.losses[start:end].cpu().numpy()
+        bad = np.flatnonzero(~np.isfinite(losses))
+        if bad.size > 0:
+            where = f"at update {start + int(bad[0]) + 1} of {self.n_updates}"
+            raise NonFiniteLoss(f"critic loss is {losses[bad[0]]} {where} (on GPU the block up to it was applied)")
+
+
+@contextmanager
+def update_modes(model: SPEQ, critic_only: bool) -> Iterator[None]:
+    """
+    The networks' modes of a phase: the critics in training mode (dropout on), the target's as configured, the
+    actor frozen in eval mode for critic-only phases; eval mode again after, whatever happens.
+    """
+    try:
+        model.policy.set_training_mode(True)
+        model.critic_target.set_training_mode(model.policy.target_dropout)
+        if critic_only:
+            model.actor.set_training_mode(False)
+        yield
+    finally:
+        model.policy.set_training_mode(False)
