@@ -557,3 +557,18 @@ def test_differences_carry_welchs_interval_beside_the_bootstrap(tmp_path: Path) 
     assert low == pytest.approx(expected.low, abs=0.06) and high == pytest.approx(expected.high, abs=0.06)
     assert low < 0 < high
     assert float(bootstrap[0].replace(",", "")) > 0  # the bootstrap's claim is stronger than three seeds allow
+
+
+def test_runs_kept_from_before_the_mask_fix_are_compared_with_their_replacements(tmp_path: Path) -> None:
+    new = {("speq", "A-v0", seed): [(100, 10, value, 1)] for seed, value in enumerate([300.0, 350.0, 400.0])}
+    old = {("speq", "A-v0", seed): [(100, 10, value, 1)] for seed, value in enumerate([200.0, 260.0, 230.0])}
+    old[("droq", "A-v0", 0)] = [(100, 10, 100.0, 0)]  # no replacement: not compared
+    write_runs(tmp_path, new)
+    write_runs(tmp_path / "before_mask_fix", old)
+    harness("report", "--out", str(tmp_path))
+    table = (tmp_path / "table1.md").read_text().split("Before and after the dropout-mask fix")[1]
+    from scipy import stats
+
+    welch = stats.ttest_ind([300.0, 350.0, 400.0], [200.0, 260.0, 230.0], equal_var=False).confidence_interval(0.95)
+    assert f"| A-v0 | speq | 230.0 +- 30.0 (3) | 350.0 +- 50.0 (3) | 120.0 | [{welch.low:,.1f}, {welch.high:,.1f}] |" in table
+    assert "| droq |" not in table

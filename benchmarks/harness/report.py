@@ -11,6 +11,7 @@ from harness.records import AXIS_LABELS, ORDER, SCORE_RULE, episodes_text, load,
 from harness.stats import final_rows
 from harness.tables import (
     aggregate,
+    before_after_table,
     budget_runs,
     budget_table,
     claim_table,
@@ -77,6 +78,8 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
     anchors = load_anchors(anchors_path) if anchors_path is not None else None
     if anchors is not None:
         lines += anchor_table(anchors, final, max(r["env_steps"] for r in main_rows))
+    if (out / "before_mask_fix" / "runs").is_dir():
+        lines += before_after_table(final, final_rows([r for r in load(out / "before_mask_fix") if not r["budget_of"]]))
     lines += provenance_table(out)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

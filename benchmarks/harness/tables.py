@@ -345,3 +345,34 @@ def sawtooth_table(rows: list[dict], out: Path) -> list[str]:
     for (env, system), (n, rises, both) in sorted(counts.items()):
         lines.append(f"| {env} | {system} | {n} | {rises} of {n} | {both} of {n} |")
     return lines
+
+
+def before_after_table(final: dict[tuple[str, str, int], dict], before: dict[tuple[str, str, int], dict]) -> list[str]:
+    """
+    Runs kept from before a fix (``<out>/before_mask_fix/runs/``) against the runs that replace them, per
+    system and env where both exist: the mean scores, new - old, and its Welch and bootstrap intervals.
+    """
+    pairs = sorted({k[:2] for k in before} & {k[:2] for k in final}, key=lambda k: (k[1], system_rank(k[0])))
+    if not pairs:
+        return []
+    lines = [
+        "",
+        "Before and after the dropout-mask fix (the runs in before_mask_fix/ against the runs that replace them; "
+        "score rule as above; an interval that holds 0: the fix's effect cannot be told from the seeds' spread):",
+        "",
+        "| env | system | before (seeds) | after (seeds) | after - before | 95% Welch t | 95% bootstrap |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for system, env in pairs:
+        old = np.array([v["mean_return"] for k, v in sorted(before.items()) if k[:2] == (system, env)])
+        new = np.array([v["mean_return"] for k, v in sorted(final.items()) if k[:2] == (system, env)])
+        if len(old) > 1 and len(new) > 1:
+            welch, boot = welch_ci(new, old), difference_ci(new, old)
+            intervals = f"[{welch[0]:,.1f}, {welch[1]:,.1f}] | [{boot[0]:,.1f}, {boot[1]:,.1f}]"
+        else:
+            intervals = "none: one seed on a side | none: one seed on a side"
+        lines.append(
+            f"| {env} | {system} | {mean_std(old)} ({len(old)}) | {mean_std(new)} ({len(new)}) | "
+            f"{new.mean() - old.mean():,.1f} | {intervals} |"
+        )
+    return lines
