@@ -397,3 +397,8 @@ def test_a_lag_delays_the_first_stop_to_the_first_lagged_change() -> None:
     stats = model.stabilize(5_000)
     assert stats.updates == 500 and stats.validation is not None and stats.validation.stopped_early
     assert stats.validation.checks == 1
+
+
+def test_early_stopping_names_a_field_that_is_not_a_string() -> None:
+    with pytest.raises(ValueError, match=r"unknown field\(s\) \[1, 'typo'\]"):
+        early_stopping.EarlyStopping.parse({1: 2, "typo": 3, "patience": 3})

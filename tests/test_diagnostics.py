@@ -1,5 +1,7 @@
 """Per-phase diagnostics: the Q-bias against Monte-Carlo returns, the phase hook, windowed losses."""
 
+import re
+
 import numpy as np
 import pytest
 import torch as th
@@ -7,6 +9,7 @@ import torch as th
 from sb3_speq import SPEQ
 from sb3_speq.common.diagnostics import q_bias
 from sb3_speq.speq.callbacks import StabilizationCallback
+from tests.conftest import tiny_kwargs
 
 
 def _model(gamma: float = 0.5) -> SPEQ:
@@ -141,3 +144,15 @@ def test_phase_losses_average_fixed_windows(n_updates: int, window: int) -> None
     assert len(losses) == n_updates
     assert stats["critic_loss_start"] == pytest.approx(np.mean(losses[:window]), rel=1e-5)
     assert stats["critic_loss_end"] == pytest.approx(np.mean(losses[-window:]), rel=1e-5)
+
+
+def test_the_verbose_line_says_why_there_is_no_q_bias_and_shows_two_loss_windows(capsys: pytest.CaptureFixture[str]) -> None:
+    # Pendulum's episodes are cut at 200 steps, shorter than the 299-step truncation margin of the Q-bias
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=0, stabilization_freq=0), verbose=1)
+    model.learn(300)
+    capsys.readouterr()
+    model.stabilize(300)
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert "nan" not in line and "Q-bias n/a" in line
+    match = re.search(r"critic loss (\S+) -> (\S+),", line)
+    assert match is not None and match.group(1) != match.group(2)  # the first and the last 150 updates

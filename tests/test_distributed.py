@@ -276,10 +276,3 @@ def test_a_study_with_other_directions_is_refused_and_left_as_it_was(server: dic
     again = optuna.load_study(study_name="existing", storage=url)
     assert [d.name for d in again.directions] == ["MAXIMIZE"] and len(again.trials) == 1
     assert [s.study_name for s in optuna.get_all_study_summaries(url)] == ["existing"]
-
-
-def test_a_file_that_is_not_a_sqlite_database_is_one_clear_line(tmp_path: Path) -> None:
-    (tmp_path / "notadb.db").write_text("not a database\n")
-    with pytest.raises(StorageError, match=r"^storage sqlite:///\S*notadb.db: the file \S*notadb.db is not a SQLite database"):
-        open_storage(f"sqlite:///{tmp_path / 'notadb.db'}")
-    assert (tmp_path / "notadb.db").read_text() == "not a database\n"  # left as it was

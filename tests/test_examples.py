@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 #: examples/tune_speq.py with tiny settings (tests/test_distributed.py runs it too)
 TUNE = [
@@ -129,3 +131,20 @@ def test_tune_example_without_a_study_name_resumes_the_same_study(tmp_path: Path
 def test_tune_example_refuses_bad_budgets() -> None:
     assert "--trials must be >= 1, got -1" in _tune("--trials", "-1", ok=False)
     assert "must exceed --learning-starts (100)" in _tune("--steps", "50", ok=False)
+
+
+@pytest.mark.parametrize(
+    "flags, named",
+    [
+        (["--eval-episodes", "0"], "--eval-episodes"),
+        (["--freq-range", "300", "100"], "--freq-range"),
+        (["--steps-range", "0", "10"], "--steps-range"),
+        (["--heartbeat", "-1"], "--heartbeat"),
+        (["--learning-starts", "-5"], "--learning-starts must be >= 0, got -5"),
+    ],
+)
+def test_the_tuning_example_refuses_bad_flags(flags: list[str], named: str, tmp_path: Path) -> None:
+    command = [sys.executable, str(ROOT / "examples" / "tune_speq.py"), *flags, "--trials", "1", "--steps", "600"]
+    result = subprocess.run(command, cwd=tmp_path, capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 2 and named in result.stderr, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr and not (tmp_path / "pareto_front.png").exists()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from sb3_speq import SPEQ
@@ -98,3 +99,19 @@ def test_crossq_gradient_steps_count_two_critics_and_every_third_actor_update() 
     counted = model_gradient_count(model)
     assert counted.critic_updates == 300 and counted.actor_updates == 100
     assert counted.total == dry_count("crossq_small", 400, learning_starts=100).total == 2 * 300 + 100
+
+
+def test_class_defaults_are_generic_and_per_env_settings_come_from_presets() -> None:
+    plain = SPEQ("MlpPolicy", "Hopper-v5")
+    paper = make_model("speq", "Hopper-v5")
+    assert (plain.learning_starts, plain.stabilization_freq, plain.stabilization_steps) == (5_000, 10_000, 75_000)
+    assert plain.target_entropy == -3.0 and plain.critic.dropout_rate == 0.01  # SB3's -dim(A), a generic rate
+    assert paper.target_entropy == -1.0 and paper.critic.dropout_rate == 1e-4  # MBPO's entropy, DroQ's table
+
+
+def test_smr_presets_follow_the_smr_reference_code() -> None:
+    for name in ("smr_sac", "smr_redq"):
+        model = make_model(name, "Hopper-v5")
+        assert model.target_entropy == -3.0  # -|A|, not MBPO's -1
+        assert model.exploration == "mean"
+        assert np.allclose(model.action_noise._sigma, 0.1)

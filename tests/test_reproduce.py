@@ -572,3 +572,52 @@ def test_runs_kept_from_before_the_mask_fix_are_compared_with_their_replacements
     welch = stats.ttest_ind([300.0, 350.0, 400.0], [200.0, 260.0, 230.0], equal_var=False).confidence_interval(0.95)
     assert f"| A-v0 | speq | 230.0 +- 30.0 (3) | 350.0 +- 50.0 (3) | 120.0 | [{welch.low:,.1f}, {welch.high:,.1f}] |" in table
     assert "| droq |" not in table
+
+
+#: a short SB3 SAC run of the harness, for the refusals below
+SAC_RUN = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", "--envs", "Pendulum-v1", "--seeds", "0"]
+SAC_RUN += ["--steps", "100", "--scale", "0.02", "--eval-episodes", "1", "--threads", "1", "--systems", "sac"]
+
+
+def sac_run(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([*SAC_RUN, *args], capture_output=True, text=True, timeout=600, check=False)
+
+
+def test_the_harness_names_what_changed_and_compares_values(tmp_path: Path) -> None:
+    out = ["--out", str(tmp_path)]
+    done = sac_run("--env-set", "max_episode_steps=50", "--tag", "t", *out)
+    assert done.returncode == 0, done.stderr[-2000:]
+    # every evaluation on a Monitor-wrapped env: SB3's warning is not printed
+    assert "not wrapped with a ``Monitor``" not in done.stderr
+    again = sac_run("--tag", "t", *out)
+    assert again.returncode != 0 and "env_kwargs" in again.stderr and "{}" not in again.stderr, again.stderr[-2000:]
+
+    pk = ["--systems", "sac", "--tag", "p", *out]
+    first = sac_run("--set", "policy_kwargs=dict(net_arch=[8], log_std_init=-3)", *pk)
+    assert first.returncode == 0, first.stderr[-2000:]
+    recorded = json.loads((tmp_path / "runs" / "sac+p__Pendulum-v1__0.json").read_text())
+    assert "use_sde" not in recorded["overrides"]  # what the user passed, not what SB3 added to it
+    # the same values with the keys in another order: the same run, skipped as done
+    same = sac_run("--set", "policy_kwargs=dict(log_std_init=-3, net_arch=[8])", *pk)
+    assert same.returncode == 0 and "(done)" in same.stdout, same.stderr[-2000:]
+
+
+@pytest.mark.parametrize(
+    "flags, message",
+    [
+        (["--eval-episodes", "0"], "--eval-episodes must be at least 1, got 0"),
+        (["--seeds", "-1"], "--seeds must be integers >= 0, got [-1]"),
+        (["--eval-every", "0"], "--eval-every must be at least 1, got 0"),
+        (["--envs", "NoSuchEnv-v0"], "--envs NoSuchEnv-v0: Environment `NoSuchEnv` doesn't exist"),
+    ],
+)
+def test_the_harness_refuses_bad_counts_and_envs_before_any_run(flags: list[str], message: str, tmp_path: Path) -> None:
+    result = sac_run(*flags, "--out", str(tmp_path))
+    assert result.returncode != 0 and message in result.stderr and "Traceback" not in result.stderr, result.stderr[-2000:]
+    assert not (tmp_path / "runs").exists()
+
+
+def test_the_report_refuses_a_missing_minutes_file(tmp_path: Path) -> None:
+    command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "report", "--out", str(tmp_path)]
+    result = subprocess.run([*command, "--minutes", "nope.json"], capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 2 and "--minutes: no file nope.json" in result.stderr

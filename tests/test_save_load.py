@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 import numpy as np
+import pytest
 import torch as th
 
 from sb3_speq import SPEQ
@@ -80,3 +84,27 @@ def test_checkpoint_saved_mid_training_loads_and_training_goes_on(tmp_path) -> N
     assert loaded.critic_updates_online == updates + 60
     # the model that saved mid-run went on training to the end
     assert model.num_timesteps == 260 and model.critic_updates_online == 260 - 50
+
+
+#: a tiny model whose schedule runs within a few hundred steps
+TINY = {"learning_starts": 50, "stabilization_freq": 100, "stabilization_steps": 10, "policy_kwargs": {"net_arch": [8]}}
+
+
+class MySPEQ(SPEQ):
+    """The ordinary way to add one argument to a subclass."""
+
+    def __init__(self, *args: Any, my_flag: bool = False, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.my_flag = my_flag
+
+
+def test_a_subclass_with_kwargs_loads_with_overrides(tmp_path: Path) -> None:
+    MySPEQ("MlpPolicy", "Pendulum-v1", my_flag=True, **TINY).save(tmp_path / "model")
+    model = MySPEQ.load(tmp_path / "model", verbose=0, stabilization_freq=200)
+    assert model.verbose == 0 and model.stabilization_freq == 200 and model.my_flag is True
+    assert SPEQ.load(tmp_path / "model", verbose=0).verbose == 0
+    # still refused: a name that no __init__ of the class takes
+    with pytest.raises(ValueError, match=r"\['no_such_argument'\] are not MySPEQ arguments"):
+        MySPEQ.load(tmp_path / "model", no_such_argument=1)
+    with pytest.raises(ValueError, match=r"stabilization_freq must be"):
+        MySPEQ.load(tmp_path / "model", stabilization_freq=-5)

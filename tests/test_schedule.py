@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from stable_baselines3.common.env_util import make_vec_env
 
-from sb3_speq import SPEQ
+from sb3_speq import SPEQ, StabilizationCallback
 from tests.conftest import tiny_kwargs
 
 
@@ -101,3 +101,37 @@ def test_learn_checks_the_settings_it_rereads_before_any_step(attribute: str, va
     with pytest.raises(ValueError, match=message):
         model.learn(200)
     assert model.num_timesteps == 0
+
+
+class Log(StabilizationCallback):
+    def __init__(self) -> None:
+        super().__init__()
+        self.phases: list[int] = []
+
+    def on_phase_end(self, stats: object) -> None:
+        self.phases.append(self.model.num_timesteps)
+
+
+def test_phases_are_refused_with_episode_train_freq() -> None:
+    kwargs = tiny_kwargs(learning_starts=0, stabilization_freq=100, train_freq=(1, "episode"))
+    with pytest.raises(ValueError, match=r"train_freq must count steps when phases run \(stabilization_freq=100\)"):
+        SPEQ("MlpPolicy", "Pendulum-v1", **kwargs)
+    # without phases an episode train_freq is SAC's and stays allowed
+    SPEQ("MlpPolicy", "Pendulum-v1", **{**kwargs, "stabilization_freq": 0}).learn(250)
+
+
+def test_one_listener_passed_twice_hears_each_phase_once() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=0))
+    log = Log()
+    model.learn(300, callback=[log, log])
+    assert log.phases == [100, 200, 300]
+
+
+def test_every_multiple_of_f_crossed_runs_a_phase() -> None:
+    # F = 5 with 5 envs, set under the model after its construction: each step crosses one multiple of F
+    # (a smaller F, which a step would cross several times, is refused by learn() as by the constructor)
+    model = SPEQ("MlpPolicy", make_vec_env("Pendulum-v1", n_envs=5), **tiny_kwargs(stabilization_freq=100))
+    model.stabilization_freq, model.stabilization_steps = 5, 1
+    model.learn(100)
+    assert model.num_timesteps == 100
+    assert model.n_stabilization_phases == len([k for k in range(1, 21) if 5 * k >= model.learning_starts])

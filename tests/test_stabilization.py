@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import copy
+import sys
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch as th
 
 from sb3_speq import SPEQ, NonFiniteLossError
+from sb3_speq.speq import fast_phase, phase
 from tests.conftest import tiny_kwargs
 
 
@@ -150,3 +153,78 @@ def test_stabilize_needs_data() -> None:
     model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
     with pytest.raises(RuntimeError, match="non-empty replay buffer"):
         model.stabilize(10)
+
+
+def test_stabilize_on_a_loaded_model_without_learn(tmp_path: Path) -> None:
+    path, buffer = _trained(tmp_path)
+    model = SPEQ.load(path)
+    model.load_replay_buffer(buffer)
+    phases, updates = model.n_stabilization_phases, model.critic_updates_stabilization
+    stats = model.stabilize(10)
+    assert stats["updates"] == 10
+    assert model.n_stabilization_phases == phases + 1
+    assert model.critic_updates_stabilization == updates + 10
+
+
+@pytest.mark.parametrize("impl", ["fast", "reference"])
+def test_interrupted_phase_counts_every_applied_update(impl: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0, stabilization_impl=impl))
+    model.learn(100)
+    before = model.critic_updates_stabilization, model.total_gradient_steps
+    calls = []
+    target = (fast_phase.FastStabilization, "update") if impl == "fast" else (phase, "reference_update")
+    original = getattr(*target)
+
+    def interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]
+        if len(calls) == 777:
+            raise KeyboardInterrupt
+        calls.append(1)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(*target, interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        model.stabilize(1_000)
+    assert model.critic_updates_stabilization == before[0] + 777
+    assert model.total_gradient_steps == before[1] + 2 * 777
+    assert model.n_stabilization_phases == 0  # an interrupted phase is not a finished one
+    assert _owns_storage(model)
+
+
+def test_failed_phase_setup_leaves_the_model_as_it_was(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0))
+    model.learn(100)
+    state = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    monkeypatch.setitem(sys.modules, "tqdm.rich", None)  # as if rich were not installed
+    with pytest.raises(ImportError):
+        model.stabilize(20, progress_bar=True)
+    assert _owns_storage(model)
+    assert all(th.equal(state[k], v) for k, v in model.policy.state_dict().items())
+    assert model.n_stabilization_phases == 0 and model.critic_updates_stabilization == 0
+    monkeypatch.undo()
+    model.learn(100, reset_num_timesteps=False)  # and it trains on
+
+
+def test_stabilize_zero_is_not_a_phase() -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=0))
+    model.learn(60)
+    stats = model.stabilize(0)
+    assert stats["updates"] == 0
+    assert model.n_stabilization_phases == 0 and model.critic_updates_stabilization == 0
+
+
+def _trained(tmp_path: Path) -> tuple[Path, Path]:
+    model = SPEQ(
+        "MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=100, stabilization_freq=200, stabilization_steps=50)
+    )
+    model.learn(300)
+    model.save(tmp_path / "a")
+    model.save_replay_buffer(tmp_path / "rb")
+    return tmp_path / "a.zip", tmp_path / "rb.pkl"
+
+
+def _owns_storage(model: SPEQ) -> bool:
+    """Every critic and target parameter in its own storage (no view into a shared stack)."""
+    pointers = [p.untyped_storage().data_ptr() for m in (model.critic, model.critic_target) for p in m.parameters()]
+    return len(set(pointers)) == len(pointers) and all(
+        p.data._base is None for m in (model.critic, model.critic_target) for p in m.parameters()
+    )

@@ -8,12 +8,15 @@ import gymnasium as gym
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList, CheckpointCallback, EvalCallback, EveryNTimesteps
+from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_speq import SPEQ, StabilizationCallback
+from tests.conftest import tiny_kwargs
+from tests.test_schedule import Log
 
 
 def snippet_model(**overrides: object) -> SPEQ:
-    """The model of the issue's snippets: F = 200, N = 50, 100 random steps."""
+    """A model with phases every 200 env steps: F = 200, N = 50, 100 random steps."""
     kwargs: dict = {
         "policy_kwargs": {"net_arch": [32, 32]},
         "learning_starts": 100,
@@ -26,15 +29,6 @@ def snippet_model(**overrides: object) -> SPEQ:
 
 def counts(model: SPEQ) -> tuple[int, int, int]:
     return model.n_stabilization_phases, model.critic_updates_stabilization, model.n_scheduled_phases
-
-
-class Log(StabilizationCallback):
-    def __init__(self) -> None:
-        super().__init__()
-        self.phases: list[int] = []
-
-    def on_phase_end(self, stats: dict[str, float]) -> None:
-        self.phases.append(self.model.num_timesteps)
 
 
 @pytest.mark.parametrize("save_freq", [100, 200, 300])
@@ -61,7 +55,7 @@ def test_a_checkpoint_at_any_step_resumes_to_the_phases_of_the_uninterrupted_run
     assert counts(loaded) == counts(reference) == (1, 50, 1)
 
 
-def test_the_issue_snippet_a_checkpoint_at_a_multiple_of_f(tmp_path: Path) -> None:
+def test_a_checkpoint_at_a_multiple_of_f_runs_its_owed_phase_after_loading(tmp_path: Path) -> None:
     m = snippet_model()
     m.learn(250, callback=CheckpointCallback(200, str(tmp_path / "ckpt"), "speq", save_replay_buffer=True))
     assert m.n_stabilization_phases == 1
@@ -147,3 +141,85 @@ def test_load_checks_what_the_constructor_checks(overrides: dict, message: str, 
     ):
         with pytest.raises(ValueError, match=message):
             snippet_model(**overrides)
+
+
+def checkpoint_with_a_phase_owed(tmp_path: Path) -> Path:
+    """F = 100, learning_starts = 100, saved by SB3's CheckpointCallback at 200, before the phase of 200 ran."""
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(learning_starts=100, stabilization_freq=100))
+    model.learn(200, callback=CheckpointCallback(200, str(tmp_path), "ckpt", save_replay_buffer=True))
+    return tmp_path
+
+
+def load(folder: Path, **overrides: object) -> SPEQ:
+    model = SPEQ.load(folder / "ckpt_200_steps", env=gym.make("Pendulum-v1"), **overrides)
+    model.load_replay_buffer(folder / "ckpt_replay_buffer_200_steps")
+    return model
+
+
+@pytest.mark.parametrize(
+    ("override", "phases"),
+    [
+        ({}, [200, 300]),
+        ({"stabilization_freq": 150}, [200, 300]),
+        ({"stabilization_freq": 300}, [200, 300]),
+        ({"stabilization_freq": 1000}, [200]),
+        ({"learning_starts": 300}, [200, 300]),
+    ],
+)
+def test_a_load_override_keeps_the_phase_owed(tmp_path: Path, override: dict, phases: list[int]) -> None:
+    model = load(checkpoint_with_a_phase_owed(tmp_path), **override)
+    assert model.pending_stabilization_phases == 1
+    log = Log()
+    model.learn(100, callback=log, reset_num_timesteps=False)
+    assert log.phases == phases  # the owed phase first, then the new settings' own
+
+
+def test_a_new_run_after_a_stop_at_a_boundary_runs_the_owed_phase_first(tmp_path: Path) -> None:
+    """docs/speq.md, "Checkpoints": a phase owed when a run stopped runs first in the next one, even a new one."""
+    model = load(checkpoint_with_a_phase_owed(tmp_path))
+    log = Log()
+    model.learn(250, callback=log, reset_num_timesteps=True)
+    assert log.phases == [0, 100, 200]
+    assert model.n_scheduled_phases == 3
+
+
+def test_a_model_saved_without_its_schedule_owes_nothing(tmp_path: Path) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1")  # the class's F, learning_starts and N
+    model.num_timesteps = 20_000
+    for name in ("phase_schedule", "_schedule_key", "n_scheduled_phases"):  # this version's and the last one's
+        model.__dict__.pop(name, None)
+    model.save(tmp_path / "model")
+    assert SPEQ.load(tmp_path / "model").pending_stabilization_phases == 0
+
+
+class StopAt(BaseCallback):
+    def __init__(self, timestep: int):
+        super().__init__()
+        self.timestep = timestep
+
+    def _on_step(self) -> bool:
+        return self.num_timesteps < self.timestep
+
+
+def test_callback_stopping_at_a_boundary_keeps_the_phase(tmp_path: Path) -> None:
+    model = SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs())
+    model.learn(300, callback=StopAt(200))
+    assert model.num_timesteps == 200
+    assert (model.n_stabilization_phases, model.pending_stabilization_phases) == (1, 1)
+    model.save(tmp_path / "stopped")
+    model.save_replay_buffer(tmp_path / "rb")
+    loaded = SPEQ.load(tmp_path / "stopped", env=model.get_env())
+    loaded.load_replay_buffer(tmp_path / "rb")
+    assert loaded.pending_stabilization_phases == 1
+    loaded.learn(100, reset_num_timesteps=False)
+    assert loaded.n_stabilization_phases == 3  # the one at 200, then 300
+    assert loaded.critic_updates_stabilization == 3 * 20
+    # a new run (reset_num_timesteps=True, as RL Zoo's -i) counts from step 0 and first runs the phase owed
+    model.learn(50)
+    assert model.n_stabilization_phases == 2 and model.pending_stabilization_phases == 0
+
+
+def test_load_with_an_env_checks_the_saved_schedule(tmp_path: Path) -> None:
+    SPEQ("MlpPolicy", "Pendulum-v1", **tiny_kwargs(stabilization_freq=3)).save(tmp_path / "f3")
+    with pytest.raises(ValueError, match=r"train_freq steps x n_envs \(1 x 4\), got 3"):
+        SPEQ.load(tmp_path / "f3", env=make_vec_env("Pendulum-v1", n_envs=4))
