@@ -19,6 +19,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym
 import numpy as np
+from harness.cli import parse_overrides
 from PIL import Image, ImageDraw
 from stable_baselines3.common.base_class import BaseAlgorithm
 
@@ -79,19 +80,20 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=1_000)
     parser.add_argument("--fps", type=int, default=25)
     parser.add_argument("--title", default=None, help="the label's first words (default: the model's file name)")
-    parser.add_argument("--env-set", nargs="*", default=[], metavar="KEY=VALUE", help="gym.make arguments (Python literals)")
+    parser.add_argument(
+        "--env-set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="gym.make arguments, as reproduce.py run --env-set takes them",
+    )
     args = parser.parse_args()
     for flag in ("every", "width", "max_steps", "fps"):
         if getattr(args, flag) < 1:
             parser.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
     if not args.model.is_file():
         parser.error(f"model: no file {args.model}")
-    import ast
-
-    env_kwargs = {}
-    for pair in args.env_set:
-        key, _, value = pair.partition("=")
-        env_kwargs[key] = ast.literal_eval(value)
+    env_kwargs = parse_overrides(args.env_set, "--env-set")  # as reproduce.py run reads them
     model = load_any(args.model)
     frames, total, steps = episode_frames(model, args.env, args.seed, args.every, args.width, args.max_steps, env_kwargs)
     title = args.title or args.model.stem
