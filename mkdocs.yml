@@ -6,7 +6,10 @@ nav:
   - Home: index.md
   - SPEQ: speq.md
   - Phases: phases.md
-  - Adaptive stabilization: adaptive.md
+  - Adaptive stabilization:
+      - Guide: adaptive.md
+      - The convergence rule's study: convergence_study.md
+      - What did not work, the held-out rule: held_out_rule.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
   - Reproducing the paper: results.md

@@ -132,7 +132,7 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
     from sb3_speq.common.buffers import transitions
     from sb3_speq.common.diagnostics import q_bias
     from sb3_speq.speq.early_stopping import PROBE_SIZE
-    from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES
+    from sb3_speq.speq.losses import COMPILE_MIN_UPDATES
 
     wrong = [n for n in args.n if n % args.check_freq or n > args.phase]
     if wrong:

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import torch as th
 
-from sb3_speq.speq.fast_phase import FastStabilization
 from sb3_speq.speq.losses import target_subset
+from sb3_speq.speq.phase import FastStabilization
 
 PIECES = (
     "batch indices",
@@ -53,7 +53,7 @@ def main() -> None:
     model = speed.make_model(speed.make_buffer(obs_dim, act_dim, 100_000, seed=0), obs_dim, act_dim, settings)
     model.policy.set_training_mode(True)
     model.critic_target.set_training_mode(model.policy.target_dropout)
-    fast = FastStabilization(model, compile=not args.eager)
+    fast = FastStabilization(model, model.phase_settings(args.updates), compile=not args.eager)
     loss_of = fast.loss  # the pieces of RowCriticLoss.__call__, one by one
     seconds = dict.fromkeys(PIECES, 0.0)
     clock = time.perf_counter

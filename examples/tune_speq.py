@@ -11,8 +11,8 @@ front of (F, N) choices.
 Several processes (or machines, with an SQL --storage URL) given the same --storage and --study-name
 fill one study, and ``--trials`` is the study's total: a study resumed from its storage runs only the
 trials it still lacks (counting completed ones), so an interrupted run continues with the same command.
-``--early-stopping on`` also searches the patience and ``min_delta`` of adaptive
-phases (``early_stopping``, N becomes the maximum); ``both`` runs a fixed-N study and an
+``--early-stopping on`` also searches the patience and ``tolerance`` of adaptive
+phases (the convergence rule, ``early_stopping``; N becomes the maximum); ``both`` runs a fixed-N study and an
 early-stopping study with the same seeds and draws both Pareto fronts in one figure.
 """
 
@@ -78,7 +78,7 @@ def main() -> None:
         if adaptive:
             early["early_stopping"] = {
                 "patience": trial.suggest_int("early_stopping.patience", max(n_max // 20, 1), n_max, log=True),
-                "min_delta": trial.suggest_float("early_stopping.min_delta", 0.0, 0.05),
+                "tolerance": trial.suggest_float("early_stopping.tolerance", 0.003, 0.05, log=True),
                 "check_freq": max(n_max // 20, 1),
             }
         model = SPEQ(

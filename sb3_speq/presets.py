@@ -16,7 +16,7 @@ from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_speq.speq.checks import check_shared
+from sb3_speq.common.checks import check_shared
 from sb3_speq.speq.early_stopping import EarlyStopping
 from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
@@ -123,13 +123,6 @@ PRESETS: dict[str, Preset] = {
             _NO_PHASES,
             env_dropout=True,
         ),
-        Preset(
-            "speq_adaptive",
-            "SPEQ whose phases stop when the held-out TD error stops improving (N is the maximum)",
-            "speq",
-            env_dropout=True,
-            early_stopping={"patience": 10_000, "check_freq": 1_000},
-        ),
         # the setting benchmarks/convergence_study.py chose (docs/adaptive.md): the fewest mean updates of
         # those that stop at or after the return's plateau at all six checkpoints of the offline study
         Preset(
@@ -137,7 +130,7 @@ PRESETS: dict[str, Preset] = {
             "SPEQ whose phases stop once the critics' values have converged (N is the maximum)",
             "speq",
             env_dropout=True,
-            early_stopping={"metric": "converged", "tolerance": 0.01, "patience": 2_000, "check_freq": 1_000, "lag": 10_000},
+            early_stopping={"tolerance": 0.01, "patience": 2_000, "check_freq": 1_000, "lag": 10_000},
         ),
         Preset("speq_no_dropout", "ablation: SPEQ without dropout", "speq", policy_kwargs={"dropout_rate": 0.0}),
         Preset("speq_ensemble", "ablation: a RedQ-style ensemble instead of dropout", "speq", {"n_target_critics": 2}, _REDQ),
@@ -184,27 +177,8 @@ def _scaled_stopping(settings: dict[str, Any], scale: float, override: dict[str,
     return merged
 
 
-def make_model(
-    preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any
-) -> OffPolicyAlgorithm:
-    """
-    A preset's SB3 ``SAC``, sb3-contrib's ``CrossQ`` or ``SPEQ`` with the paper's settings (5,000 random steps,
-    F = 10k, N = 75k, the env's target entropy and dropout rate).
-
-    :param preset: a key of :data:`PRESETS`
-    :param env: the environment or its id
-    :param env_id: id used to look up ``ENV_SETTINGS`` when ``env`` is an object
-    :param scale: shrinks random steps, F and N together (CPU-sized runs)
-    :param overrides: constructor arguments over the preset's (``policy_kwargs``, ``early_stopping`` merged)
-    """
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-    if not 0.0 < scale <= 1.0:
-        raise ValueError(f"scale must be in (0, 1], got {scale!r}")
-    spec = PRESETS[preset]
-    # the model may write into the dicts it is given (SB3 adds use_sde to policy_kwargs): copy the caller's
-    overrides = {k: dict(v) if isinstance(v, dict) else v for k, v in overrides.items()}
-    env_settings = ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {})
+def _preset_kwargs(spec: Preset, env_settings: dict[str, Any], scale: float, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The constructor arguments of ``spec`` on an env with ``env_settings``, ``overrides`` over them (consumed)."""
     kwargs: dict[str, Any] = scaled_defaults(spec.algo, scale)
     if "target_entropy" in env_settings and spec.env_target_entropy:
         kwargs["target_entropy"] = env_settings["target_entropy"]
@@ -222,6 +196,30 @@ def make_model(
     if policy_kwargs and isinstance(overrides.get("policy_kwargs", {}), dict):
         kwargs["policy_kwargs"] = {**policy_kwargs, **overrides.pop("policy_kwargs", {})}
     kwargs.update(overrides)
+    return kwargs
+
+
+def make_model(
+    preset: str, env: GymEnv | str, env_id: str | None = None, scale: float = 1.0, **overrides: Any
+) -> OffPolicyAlgorithm:
+    """
+    A preset's SB3 ``SAC``, sb3-contrib's ``CrossQ`` or ``SPEQ`` with the paper's settings (5,000 random steps,
+    F = 10k, N = 75k, the env's target entropy and dropout rate).
+
+    :param preset: a key of :data:`PRESETS`
+    :param env: the environment or its id
+    :param env_id: id used to look up ``ENV_SETTINGS`` when ``env`` is an object
+    :param scale: shrinks random steps, F and N together (CPU-sized runs)
+    :param overrides: constructor arguments over the preset's (``policy_kwargs``, ``early_stopping`` merged)
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    if not 0.0 < scale <= 1.0:
+        raise ValueError(f"scale must be in (0, 1], got {scale!r}")
+    # the model may write into the dicts it is given (SB3 adds use_sde to policy_kwargs): copy the caller's
+    overrides = {k: dict(v) if isinstance(v, dict) else v for k, v in overrides.items()}
+    spec = PRESETS[preset]
+    kwargs = _preset_kwargs(spec, ENV_SETTINGS.get(env_id or (env if isinstance(env, str) else ""), {}), scale, overrides)
     check_shared(kwargs)  # SPEQ checks these itself; SAC and CrossQ would train on them
     model = ENGINES[spec.algo]("MlpPolicy", env, **kwargs)
     if spec.exploration_noise is not None and model.action_noise is None:

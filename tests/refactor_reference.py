@@ -25,7 +25,7 @@ TIMING_KEYS = ("seconds", "updates_per_second", "val_seconds")
 #: the tolerance twin's updates on a fixed buffer (:func:`fixed_buffer_run`)
 CASES: dict[str, dict[str, Any]] = {
     "fixed_n": {},
-    "early_stopping": {"early_stopping": {"patience": 60, "check_freq": 20, "min_steps": 40}},
+    "early_stopping": {"early_stopping": {"patience": 60, "check_freq": 20, "min_steps": 40, "tolerance": 0.02}},
     "fixed_buffer": {},
 }
 

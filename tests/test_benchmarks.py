@@ -48,34 +48,9 @@ def test_phase_breakdown_runs() -> None:
     assert "| Adam.step() |" in stdout and "ms per update" in stdout
 
 
-def test_validation_curve_runs(tmp_path: Path) -> None:
-    from sb3_speq import SPEQ
-
-    model = SPEQ("MlpPolicy", "Pendulum-v1", learning_starts=100, stabilization_freq=0, seed=0)
-    model.learn(300)
-    model.save(tmp_path / "model.zip")
-    model.save_replay_buffer(tmp_path / "buffer.pkl")
-    out = tmp_path / "curve.json"
-    stdout = _run(
-        "benchmarks/validation_curve.py",
-        "--model",
-        str(tmp_path / "model.zip"),
-        "--buffer",
-        str(tmp_path / "buffer.pkl"),
-        "--updates",
-        "40",
-        "--check-freq",
-        "20",
-        "--json",
-        str(out),
-        "--plot",
-        str(tmp_path / "curve.png"),
-    )
-    assert "update | td | policy | q_bias" in stdout
-    curve = json.loads(out.read_text())["curve"]
-    assert [row["update"] for row in curve] == [0, 20, 40]  # the phase ran all its updates
-    assert curve[0]["td"] != curve[-1]["td"]  # and the critics changed
-    assert (tmp_path / "curve.png").stat().st_size > 0
+def test_check_share_runs() -> None:
+    stdout = _run("benchmarks/check_share.py", "--buffers", "2000", "--updates", "2000", "--repeats", "1")
+    assert "buffer 2,000: 2,000 updates, 2 checks" in stdout and "share of the phase's time median" in stdout
 
 
 def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Path) -> None:

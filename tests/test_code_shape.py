@@ -80,3 +80,40 @@ def test_no_code_is_packed_behind_fmt_skip() -> None:
                 marked.append(f"{path.relative_to(root)}:{token.start[0]}")
     assert len(files) > 50
     assert marked == []
+
+
+#: the files that make a phase: they know the networks, the buffer and the phase's settings, not the algorithm class
+PHASE_FILES = ("phase.py", "early_stopping.py", "losses.py")
+
+
+def test_the_phase_knows_the_networks_not_the_algorithm_class() -> None:
+    for name in PHASE_FILES:
+        tree = ast.parse((SPEQ_DIR / name).read_text())
+        imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+        assert not imported & {"sb3_speq.speq.speq", "sb3_speq.speq.stabilization"}, name  # not even for type hints
+    reads = {attr for name in PHASE_FILES for attr in re.findall(r"\bmodel\.(\w+)", (SPEQ_DIR / name).read_text())}
+    assert len(reads) <= 12, sorted(reads)
+
+
+def test_no_function_body_is_over_40_lines() -> None:
+    # SPEQ.__init__ passes SB3's arguments through one by one, as SB3's algorithms do
+    long = []
+    for path in PACKAGE.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef) and node.end_lineno is not None:
+                lines = node.end_lineno - node.body[0].lineno + 1
+                if lines > 40 and (path.name, node.name) != ("speq.py", "__init__"):
+                    long.append(f"{path.relative_to(PACKAGE)}:{node.name} ({lines} lines)")
+    assert long == []
+
+
+def test_benchmarks_are_small_and_import_only_public_names() -> None:
+    root = PACKAGE.parent / "benchmarks"
+    files = list(root.rglob("*.py"))
+    assert len(files) > 10
+    for path in files:
+        assert len(path.read_text().splitlines()) <= 500, path
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("sb3_speq"):
+                names = [*node.module.split("."), *(alias.name for alias in node.names)]
+                assert not any(name.startswith("_") for name in names), f"{path.name}: {ast.unparse(node)}"

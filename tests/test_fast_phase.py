@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
-from sb3_speq.speq import fast_phase, losses
+from sb3_speq.speq import losses, phase
 from tests.conftest import tiny_kwargs
 from tests.test_stabilization import same_start, snapshot, trained
 
@@ -68,8 +68,8 @@ def test_failed_compilation_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch)
     def broken(*args: object, **kwargs: object) -> th.Tensor:
         raise RuntimeError("no C++ compiler")
 
-    monkeypatch.setattr(fast_phase, "_COMPILED", {"cpu": broken})
-    monkeypatch.setattr(fast_phase, "_COMPILE_FAILED", [])
+    monkeypatch.setattr(losses, "_COMPILED", {"cpu": broken})
+    monkeypatch.setattr(losses, "_COMPILE_FAILED", [])
     model = trained()
     model.stabilization_compile = True
     with pytest.warns(UserWarning, match="torch.compile of the phase update failed"):
@@ -80,13 +80,13 @@ def test_failed_compilation_falls_back_to_eager(monkeypatch: pytest.MonkeyPatch)
 
 def test_target_dropout_setting_reaches_the_fast_phase(monkeypatch: pytest.MonkeyPatch) -> None:
     seen: list[tuple[bool, bool]] = []
-    original = fast_phase.phase_loss
+    original = losses.phase_loss
 
     def recording(params, target_params, rows, noise, masks, target_masks, *rest):  # type: ignore[no-untyped-def]
         seen.append((masks is not None, target_masks is not None))
         return original(params, target_params, rows, noise, masks, target_masks, *rest)
 
-    monkeypatch.setattr(fast_phase, "phase_loss", recording)
+    monkeypatch.setattr(losses, "phase_loss", recording)
     for target_dropout in (True, False):
         model = SPEQ(
             "MlpPolicy",
@@ -109,7 +109,8 @@ def test_no_hidden_layer_critic() -> None:
 def test_a_critic_activation_other_than_relu_gives_the_reference_phase() -> None:
     """The fast path's loss is written for ReLU: a Tanh critic's phase computes what the reference phase does."""
     model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0, "activation_fn": th.nn.Tanh})
-    assert fast_phase.fast_path_unsupported(model) == "activation_fn=Tanh (the fast path is written for ReLU)"
+    reason = phase.fast_path_unsupported(model.policy, model.replay_buffer, model.phase_settings(1))
+    assert reason == "activation_fn=Tanh (the fast path is written for ReLU)"
     restore = same_start(model)
     results = []
     for impl in ("reference", "fast"):

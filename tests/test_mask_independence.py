@@ -13,7 +13,8 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_speq import SPEQ
 from sb3_speq.common.dropout import MaskSampler
-from sb3_speq.speq.fast_phase import FastStabilization, RowCriticLoss
+from sb3_speq.speq.losses import RowCriticLoss
+from sb3_speq.speq.phase import FastStabilization
 
 #: draws per side of each comparison; with one mask shared by equal-width layers these cases
 #: gave z of 7.6 to 12.3
@@ -66,7 +67,7 @@ def test_the_fast_loss_draws_separate_masks_for_online_and_target_layers() -> No
     model = SPEQ("MlpPolicy", "Pendulum-v1", policy_kwargs={"dropout_rate": 0.1}, seed=0)
     model.policy.set_training_mode(True)
     model.critic_target.set_training_mode(True)
-    loss = RowCriticLoss(model)
+    loss = RowCriticLoss(model.policy, model.n_target_critics)
     masks = loss.critic.dropout_masks(256, sampler=loss.sampler)
     target_masks = loss.critic_target.dropout_masks(256, sampler=loss.target_sampler)
     assert masks is not None and target_masks is not None
@@ -78,7 +79,7 @@ def test_the_fast_loss_draws_separate_masks_for_online_and_target_layers() -> No
 def test_fast_phase_loss_matches_the_reference_update_in_distribution(net_arch: list[int], p: float) -> None:
     """The mean critic loss on the same buffer rows: the fast phase's against the reference update's."""
     model = filled(net_arch, p)
-    fast = FastStabilization(model)
+    fast = FastStabilization(model, model.phase_settings(1))
     np.random.seed(0)
     indices = fast.sample_indices()
     rows = fast.table.index_select(0, indices)
@@ -95,7 +96,7 @@ def test_compiled_online_loss_matches_the_eager_online_loss_in_distribution(
 ) -> None:
     """``online_compile``'s loss on one sampled batch (normalised by VecNormalize too) against SB3's eager one."""
     model = filled(net_arch, 0.1, vec_normalize=vec_normalize)
-    row_loss = RowCriticLoss(model, compile=compile)
+    row_loss = RowCriticLoss(model.policy, model.n_target_critics, compile=compile)
     np.random.seed(0)
     replay_data = model.replay_buffer.sample(256, env=model._vec_normalize_env)  # type: ignore[union-attr]
     with th.no_grad():

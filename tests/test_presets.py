@@ -39,18 +39,18 @@ def test_unknown_preset() -> None:
 
 
 def test_scale_shrinks_a_presets_update_counts_and_keeps_its_other_settings(monkeypatch: pytest.MonkeyPatch) -> None:
-    stopping = {"metric": "converged", "tolerance": 0.05, "patience": 10_000, "check_freq": 1_000, "lag": 10_000}
+    stopping = {"tolerance": 0.05, "patience": 10_000, "check_freq": 1_000, "lag": 10_000}
     monkeypatch.setitem(PRESETS, "rule", Preset("rule", "a stop rule", "speq", early_stopping=stopping))
     model = make_model("rule", "Pendulum-v1", scale=0.57)
     # int(10_000 * 0.57) is 5,699: the lag is 10 checks of the scaled check_freq, not a rounded product
-    assert model.early_stopping == EarlyStopping(metric="converged", tolerance=0.05, patience=5_699, check_freq=570, lag=5_700)
+    assert model.early_stopping == EarlyStopping(tolerance=0.05, patience=5_699, check_freq=570, lag=5_700)
     assert stopping["patience"] == 10_000  # the preset itself is untouched
 
 
 def test_speq_converged_is_the_setting_the_offline_study_chose() -> None:
     # docs/adaptive.md, "How the settings are chosen": the change over 10,000 updates under 1% for 2,000 updates
     model = make_model("speq_converged", "Hopper-v5")
-    chosen = EarlyStopping(metric="converged", tolerance=0.01, patience=2_000, check_freq=1_000, lag=10_000)
+    chosen = EarlyStopping(tolerance=0.01, patience=2_000, check_freq=1_000, lag=10_000)
     assert model.early_stopping == chosen
     assert model.stabilization_steps == 75_000  # N stays the paper's, as the maximum
 

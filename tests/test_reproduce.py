@@ -82,13 +82,14 @@ def test_run_resume_budget_and_report(tmp_path: Path) -> None:
 def test_a_variant_of_a_preset(tmp_path: Path) -> None:
     # --set overrides the preset's arguments; --tag names the variant in files, CSVs and the report
     out = ["--out", str(tmp_path), "--threads", "1"]
-    variant = ["--set", "early_stopping=dict(min_steps=1000)", "--tag", "warmup"]
-    harness("run", "--systems", "speq_adaptive", *variant, *COMMON, *out)
-    run = rows(tmp_path / "runs" / "speq_adaptive+warmup__Pendulum-v1__0.csv")
-    assert {r["system"] for r in run} == {"speq_adaptive+warmup"}
-    (phase,) = rows(tmp_path / "phases" / "speq_adaptive+warmup__Pendulum-v1__0.csv")
-    assert 1_000 <= float(phase["updates"]) <= 1_500  # the warm-up of 1,000; N = 75,000 x 0.02
-    assert "| speq_adaptive+warmup | Pendulum-v1 | 1 | 1.0 |" in (harness("report", *out[:2]).stdout)
+    # every change is under a tolerance of 1: the rule stops at the end of its warm-up (N = 75,000 x 0.02 = 1,500)
+    variant = ["--set", "early_stopping=dict(min_steps=1000, tolerance=1.0)", "--tag", "warmup"]
+    harness("run", "--systems", "speq_converged", *variant, *COMMON, *out)
+    run = rows(tmp_path / "runs" / "speq_converged+warmup__Pendulum-v1__0.csv")
+    assert {r["system"] for r in run} == {"speq_converged+warmup"}
+    (phase,) = rows(tmp_path / "phases" / "speq_converged+warmup__Pendulum-v1__0.csv")
+    assert float(phase["updates"]) == 1_000
+    assert "| speq_converged+warmup | Pendulum-v1 | 1 | 1.0 |" in (harness("report", *out[:2]).stdout)
     command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "run", "--set", "n=1", *COMMON, *out]
     result = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode != 0 and "--set needs a --tag" in result.stderr

@@ -125,11 +125,11 @@ def test_optimize_keeps_a_pinned_f_and_scales_n_to_the_budget(tmp_path: Path) ->
 
 
 def test_adaptive_phase_keys_from_the_command_line(tmp_path: Path) -> None:
-    params = [*TINY, "early_stopping:dict(patience=10, check_freq=10, min_delta=0.0)"]
+    params = [*TINY, "early_stopping:dict(patience=10, check_freq=10, tolerance=0.05)"]
     result = zoo(
         "train", "--algo", "speq", "--env", "Pendulum-v1", "-n", "400", "-f", "logs", "-params", *params, cwd=tmp_path
     )
-    assert "validation td:" in result.stdout  # the phases ran with early stopping
+    assert "critics' change:" in result.stdout  # the phases ran with the convergence rule
     model = SPEQ.load(tmp_path / "logs" / "speq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
     assert model.early_stopping is not None
     assert (model.early_stopping.patience, model.early_stopping.check_freq) == (10, 10)

@@ -72,11 +72,11 @@ def test_a_trial_without_phases_warns() -> None:
         _sample({"n_timesteps": 600, "learning_starts": 5000, "stabilization_freq": 500, "pinned": {"stabilization_freq"}}, 1)
 
 
-def test_patience_and_min_delta_are_searched_for_adaptive_phases() -> None:
+def test_patience_and_tolerance_are_searched_for_adaptive_phases() -> None:
     configured = {"patience": 10_000, "check_freq": 500}
     for params in _sample({"n_timesteps": 300_000, "early_stopping": configured}, n_trials=5):
         stopping = params["early_stopping"]
-        assert 1_000 <= stopping["patience"] <= 30_000 and 0.0 <= stopping["min_delta"] <= 0.05
+        assert 1_000 <= stopping["patience"] <= 30_000 and 0.003 <= stopping["tolerance"] <= 0.05
         assert stopping["check_freq"] == 500  # the configured fields are kept
     for params in _sample({"n_timesteps": 300_000}, n_trials=2):  # fixed-N phases: nothing to search
         assert "early_stopping" not in params
@@ -84,18 +84,16 @@ def test_patience_and_min_delta_are_searched_for_adaptive_phases() -> None:
         assert "early_stopping" not in params
 
 
-def test_the_convergence_rule_searches_its_tolerance_not_min_delta() -> None:
-    configured = {"metric": "converged", "patience": 2_000, "check_freq": 1_000, "lag": 10_000}
+def test_the_configured_lag_is_kept() -> None:
+    configured = {"patience": 2_000, "check_freq": 1_000, "lag": 10_000}
     for params in _sample({"n_timesteps": 300_000, "early_stopping": configured}, n_trials=5):
-        stopping = params["early_stopping"]
-        assert "min_delta" not in stopping and 0.003 <= stopping["tolerance"] <= 0.05  # what the rule reads
-        assert (stopping["metric"], stopping["lag"]) == ("converged", 10_000)
+        assert params["early_stopping"]["lag"] == 10_000
 
 
 def test_a_trial_converts_back_to_the_early_stopping_it_ran() -> None:
-    params = {"stabilization_freq": 1000, "early_stopping.patience": 2000, "early_stopping.min_delta": 0.01}
+    params = {"stabilization_freq": 1000, "early_stopping.patience": 2000, "early_stopping.tolerance": 0.01}
     converted = convert_speq_params(params, {"patience": 10_000, "check_freq": 500})
     assert converted == {
         "stabilization_freq": 1000,
-        "early_stopping": {"patience": 2000, "check_freq": 500, "min_delta": 0.01},
+        "early_stopping": {"patience": 2000, "check_freq": 500, "tolerance": 0.01},
     }

@@ -20,6 +20,17 @@ HARNESS_KEYS = {
 }
 
 
+#: systems whose presets are retired, by the preset they differ from only in what the report does not read (the
+#: held-out stop rule): their committed runs report as they did
+RETIRED = {"speq_adaptive": "speq"}
+
+
+def preset_of(system: str) -> str:
+    """The preset name of a run's system (``speq+n25k`` -> ``speq``; a retired system -> the preset it ran on)."""
+    name = system.split("__")[0].split("+")[0]
+    return RETIRED.get(name, name)
+
+
 #: the paper's order of systems in tables and legends
 ORDER = [
     "sac",
@@ -280,7 +291,7 @@ def phase_updates(row: dict) -> float:
     2 critics + the actor per online step; DroQ: 20 updates of 2 critics + the actor), over its critics."""
     from sb3_speq.presets import PRESETS, dry_count
 
-    preset = row["system"].split("+")[0]
+    preset = preset_of(row["system"])
     random_steps = max(int(5_000 * row["scale"]), 1)
     if preset not in PRESETS:
         online = max(row["env_steps"] - random_steps, 0)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.records import CLAIM, ORDER, PAPER_RATIOS, load_phases, phase_updates, system_rank
+from harness.records import CLAIM, ORDER, PAPER_RATIOS, load_phases, phase_updates, preset_of, system_rank
 from harness.stats import bootstrap_ci, difference_ci, iqm, mean_std, sample_std, welch_ci
 
 
@@ -270,7 +270,7 @@ def unrecorded(name: str) -> str:
     """The provenance row of a run made before runs recorded one: whether the dropout-mask fix can change it."""
     from sb3_speq.presets import PRESETS
 
-    spec = PRESETS.get(name.split("__")[0].split("+")[0])
+    spec = PRESETS.get(preset_of(name))
     if spec is None:
         return "not recorded (a system this version has no preset for)"
     kwargs, dropout = spec.kwargs, spec.policy_kwargs.get("dropout_rate", 1.0 if spec.env_dropout else 0.01)

@@ -4,16 +4,16 @@ from __future__ import annotations
 
 import itertools
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_speq.common.buffers import take_rows, transitions
-
-if TYPE_CHECKING:
-    from stable_baselines3 import SAC
 
 #: a truncated episode's last states are dropped until the missing tail weighs at most this (gamma^k)
 TAIL_WEIGHT = 0.05
@@ -41,7 +41,26 @@ def _last_episodes(buffer: Any, n_episodes: int, gamma: float) -> list[tuple[np.
     return episodes
 
 
-def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
+class CriticModel(Protocol):
+    """What :func:`q_bias` reads of a model (SB3's SAC, SPEQ, or anything with these)."""
+
+    @property
+    def replay_buffer(self) -> ReplayBuffer | None: ...
+
+    @property
+    def _vec_normalize_env(self) -> VecNormalize | None: ...
+
+    @property
+    def gamma(self) -> float: ...
+
+    @property
+    def critic(self) -> BaseModel: ...
+
+    @property
+    def device(self) -> th.device: ...
+
+
+def q_bias(model: CriticModel, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, float]:
     """
     The critics' estimate (dropout off) on the last ``n_episodes`` complete episodes of the replay
     buffer against their discounted Monte-Carlo returns. The last states of an episode cut by a time
@@ -62,21 +81,7 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
     if not episodes:
         return {**nan, "n_states": 0.0}
     row_idx, env_idx, mc = (np.concatenate(column) for column in zip(*episodes))
-    data = transitions(buffer, row_idx, env_idx)
-    critic = model.critic
-    was_training = critic.training
-    critic.set_training_mode(False)
-    parts = []
-    try:
-        with th.no_grad():
-            for begin in range(0, len(row_idx), chunk):
-                part = slice(begin, begin + chunk)
-                obs: Any = obs_as_tensor(take_rows(data["obs"], part), model.device)
-                actions = th.as_tensor(data["actions"][part], device=model.device, dtype=th.float32)
-                parts.append(th.stack(critic(obs, actions)))
-    finally:
-        critic.set_training_mode(was_training)
-    q = th.cat(parts, dim=1)
+    q = _values(model.critic, transitions(buffer, row_idx, env_idx), model.device, chunk)
     q_mean, q_min = q.mean(dim=0).flatten().cpu().numpy(), q.min(dim=0).values.flatten().cpu().numpy()
     mc_mean = float(mc.mean())
     bias = float(q_mean.mean() - mc_mean)
@@ -88,3 +93,20 @@ def q_bias(model: SAC, n_episodes: int = 10, chunk: int = 65_536) -> dict[str, f
         "normalized_bias": bias / abs(mc_mean) if mc_mean != 0 else math.nan,
         "n_states": float(len(row_idx)),
     }
+
+
+@th.no_grad()
+def _values(critic: BaseModel, data: dict[str, Any], device: th.device, chunk: int) -> th.Tensor:
+    """``(n_critics, n, 1)`` values of the transitions ``data`` with dropout off (the critic's mode restored)."""
+    was_training = critic.training
+    critic.set_training_mode(False)
+    parts = []
+    try:
+        for begin in range(0, len(data["actions"]), chunk):
+            part = slice(begin, begin + chunk)
+            obs: Any = obs_as_tensor(take_rows(data["obs"], part), device)
+            actions = th.as_tensor(data["actions"][part], device=device, dtype=th.float32)
+            parts.append(th.stack(critic(obs, actions)))
+    finally:
+        critic.set_training_mode(was_training)
+    return th.cat(parts, dim=1)

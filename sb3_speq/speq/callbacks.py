@@ -46,3 +46,9 @@ class StabilizationCallback(BaseCallback):
 
     def on_phase_end(self, stats: PhaseStats) -> None:
         """Called right after each phase, before that env step's online update, with what :meth:`SPEQ.stabilize` returned."""
+
+
+def phase_listeners(callback: BaseCallback) -> list[StabilizationCallback]:
+    """Every :class:`StabilizationCallback` in the tree of ``callback``, each once."""
+    found = [c for c in find_callbacks(callback) if isinstance(c, StabilizationCallback)]
+    return list({id(c): c for c in found}.values())

@@ -1,18 +1,35 @@
-"""The pieces of SAC's critic update that the online update, the reference phase and the fast phase share."""
+"""
+SAC's critic loss, in its pieces and as one pure function of rows (:func:`phase_loss`) with its compilation
+(docs/performance.md): the online update, the reference phase and the fast phase all take it from here.
+"""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+import warnings
+from collections.abc import Callable, Iterable, Sequence
 
 import torch as th
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+
+from sb3_speq.common.dropout import MaskSampler
+from sb3_speq.speq.policies import DropoutEnsembleCritic, SPEQPolicy, ensemble_forward
 
 #: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
 TANH_EPS = 1e-6
+#: ``stabilization_compile="auto"`` compiles phases of at least this many updates (on CPU)
+COMPILE_MIN_UPDATES = 10_000
+#: ``online_compile="auto"`` compiles the online critic loss from this many critic updates per rollout (on CPU):
+#: any UTD above SPEQ's 1, whose eager online update (and its random streams) stays SB3's
+ONLINE_COMPILE_MIN_UPDATES = 2
+Params = Sequence[th.Tensor]
+#: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
+_COMPILED: dict[str, Callable[..., th.Tensor]] = {}
+_COMPILE_FAILED: list[str] = []
 
 
 class NonFiniteLossError(RuntimeError):
-    """A critic loss (or the held-out validation metric) became NaN or infinite; training stopped before stepping on it."""
+    """A critic loss (or the convergence rule's change) became NaN or infinite; training stopped before stepping on it."""
 
 
 class NonFiniteLoss(Exception):
@@ -69,7 +86,7 @@ def critic_loss(current_q: th.Tensor, target_q: th.Tensor) -> th.Tensor:
 def squashed_sample(
     mean: th.Tensor, std: th.Tensor, log_density_const: th.Tensor, noise: th.Tensor
 ) -> tuple[th.Tensor, th.Tensor]:
-    """``tanh(mean + std * noise)`` and its log-density, as SB3 computes them; ``log_density_const``: see FastStabilization."""
+    """``tanh(mean + std * noise)`` and its log-density, as SB3 computes them; ``log_density_const``: see transition_rows."""
     actions = th.tanh(mean + std * noise)
     log_prob = (
         log_density_const
@@ -94,3 +111,172 @@ def td_target(
     if subset is not None:
         next_q = next_q.index_select(0, subset)
     return rewards + discounts * (next_q.min(dim=0).values - ent_coef * next_log_prob)
+
+
+def wants_compile(setting: bool | str, device: th.device, updates: int, threshold: int) -> bool:
+    """
+    The one compile rule of the phase and the online loss: ``True`` / ``False`` as set; ``"auto"``: on CPU when
+    at least ``threshold`` updates run through the loss at a time (a phase's N, a rollout's online updates).
+    """
+    if setting == "auto":
+        return device.type == "cpu" and updates >= threshold
+    return bool(setting)
+
+
+def row_loss_unsupported(policy: SPEQPolicy, use_sde: bool) -> str | None:
+    """Why :func:`phase_loss` cannot compute ``policy``'s critic loss (``None``: it can), in a phase or online."""
+    if use_sde:
+        return "use_sde=True"
+    for name, critic in (("critic", policy.critic), ("critic_target", policy.critic_target)):
+        if any(True for _ in critic.features_extractor.parameters()):
+            return f"a {name} features extractor with trainable parameters"
+    activation = policy.critic.activation
+    if type(activation) is not th.nn.ReLU:  # phase_loss's ensemble_forward applies its default, ReLU
+        return f"activation_fn={type(activation).__name__} (the fast path is written for ReLU)"
+    return None
+
+
+def phase_loss(
+    params: Sequence[th.Tensor],
+    target_params: Sequence[th.Tensor],
+    rows: th.Tensor,
+    noise: th.Tensor,
+    masks: Sequence[th.Tensor] | None,
+    target_masks: Sequence[th.Tensor] | None,
+    ent_coef: th.Tensor,
+    subset: th.Tensor | None,
+    widths: tuple[int, ...],
+    n_layers: int,
+) -> th.Tensor:
+    """
+    The critic loss of one phase update as a pure function (what ``torch.compile`` compiles) of both critics'
+    parameters, ``(batch, width)`` rows of the frozen buffer (columns of ``widths``), ``(batch, A)`` noise for
+    the next actions, the dropout masks (``None``: none), alpha (a tensor: no recompile) and RedQ's subset.
+    """
+    n_critics = params[0].shape[0]
+    online_input = rows[:, : widths[0] + widths[1]].expand(n_critics, -1, -1)
+    _, _, rewards, discounts, next_features, mean, std, log_density_const = rows.split(widths, dim=1)
+    with th.no_grad():
+        next_actions, next_log_prob = squashed_sample(mean, std, log_density_const, noise)
+        target_input = th.cat([next_features, next_actions], dim=1).expand(n_critics, -1, -1)
+        next_q = ensemble_forward(target_input, *_layers(target_params, n_layers), masks=target_masks)
+        target_q = td_target(rewards, discounts, next_q, next_log_prob, ent_coef, subset)
+    return critic_loss(ensemble_forward(online_input, *_layers(params, n_layers), masks=masks), target_q)
+
+
+def _layers(params: Params, n_layers: int) -> tuple[Params, Params, Params, Params]:
+    """Weights, biases, LayerNorm weights and LayerNorm biases from the flat parameter list."""
+    a, b = n_layers, 2 * n_layers
+    c = b + (len(params) - b) // 2
+    return params[:a], params[a:b], params[b:c], params[c:]
+
+
+def compiled_phase_loss(device: th.device) -> Callable[..., th.Tensor] | None:
+    """:func:`phase_loss` compiled for ``device`` (once per process), ``None`` if compiling failed before."""
+    if not _COMPILE_FAILED and device.type not in _COMPILED:
+        # CUDA graphs on GPU (LeanRL's route): the update's many small kernels launched as one graph
+        mode = "reduce-overhead" if device.type == "cuda" else None
+        _COMPILED[device.type] = th.compile(phase_loss, dynamic=False, mode=mode)
+    return None if _COMPILE_FAILED else _COMPILED[device.type]
+
+
+@th.no_grad()
+def transition_rows(
+    policy: SPEQPolicy,
+    obs: th.Tensor | dict[str, th.Tensor],
+    next_obs: th.Tensor | dict[str, th.Tensor],
+    actions: th.Tensor,
+    rewards: th.Tensor,
+    discounts: th.Tensor,
+) -> tuple[th.Tensor, tuple[int, ...]]:
+    """
+    The rows :func:`phase_loss` reads, ``[phi(s), a, r, gamma (1 - d), phi(s'), mu(s'), sigma(s'), c(s')]``, of
+    transitions on the policy's device (``phi`` the critic's parameter-free features, ``mu, sigma`` the actor's
+    Gaussian as it is now, ``c = -sum(log sigma) - A/2 log(2 pi)``), and the widths of those columns.
+    """
+    critic, critic_target = policy.critic, policy.critic_target
+    features = critic.extract_features(obs, critic.features_extractor)
+    next_features = critic_target.extract_features(next_obs, critic_target.features_extractor)
+    mean, log_std, _ = policy.actor.get_action_dist_params(next_obs)
+    log_density_const = -log_std.sum(dim=1, keepdim=True) - 0.5 * mean.shape[1] * math.log(2 * math.pi)
+    n = len(discounts)
+    stored = [actions.reshape(n, -1), rewards.reshape(n, 1), discounts.reshape(n, 1)]
+    row = [features, *stored, next_features, mean, log_std.exp(), log_density_const]
+    return th.cat([part.float() for part in row], dim=1), tuple(part.shape[1] for part in row)
+
+
+class RowCriticLoss:
+    """
+    :func:`phase_loss` for ``policy``'s critics on rows of :func:`transition_rows`, with its own noise and dropout
+    masks, compiled if ``compile`` (eager, with a warning, if that fails): the loss of the fast phase and of the
+    compiled online update.
+
+    :param policy: the policy whose critics (and targets) the loss reads
+    :param n_target: RedQ's target minimum over this many critics (``None``: all)
+    :param compile: run the loss compiled
+    """
+
+    def __init__(self, policy: SPEQPolicy, n_target: int | None, compile: bool = False):
+        self.policy = policy
+        self.critic: DropoutEnsembleCritic = policy.critic
+        self.critic_target: DropoutEnsembleCritic = policy.critic_target
+        self.n_target = n_target
+        self.params: list[th.Tensor] = list(self.critic.parameters())
+        self.target_params: list[th.Tensor] = list(self.critic_target.parameters())
+        self.n_layers = len(self.critic.weights)
+        # masks are consumed by one update before the next is drawn, so their buffers can be reused
+        self.sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.target_sampler = MaskSampler(self.critic.dropout_rate, self.critic.dropout_method, reuse=True)
+        self.loss_fn: Callable[..., th.Tensor] = (compiled_phase_loss(policy.device) if compile else None) or phase_loss
+        #: whether the loss runs compiled (False after a failed compilation)
+        self.compiled = self.loss_fn is not phase_loss
+
+    def __call__(self, rows: th.Tensor, widths: tuple[int, ...], ent_coef: th.Tensor) -> th.Tensor:
+        """The critic loss on ``rows`` (``(batch, sum(widths))``) with entropy coefficient ``ent_coef``."""
+        batch = rows.shape[0]
+        noise = th.randn(batch, widths[1], device=rows.device)
+        subset = target_subset(self.critic.n_critics, self.n_target, rows.device)
+        masks = self.critic.dropout_masks(batch, sampler=self.sampler)
+        target_masks = self.critic_target.dropout_masks(batch, sampler=self.target_sampler)
+        args = (self.params, self.target_params, rows, noise, masks, target_masks, ent_coef, subset)
+        try:
+            return self.loss_fn(*args, widths, self.n_layers)
+        except Exception as error:
+            if not self.compiled:
+                raise
+            # compiling needs a working C++ toolchain; never fail a run over it
+            _COMPILE_FAILED.append(repr(error))
+            warnings.warn(f"SPEQ: torch.compile of the phase update failed ({error!r}); using the eager update")
+            self.loss_fn = phase_loss
+            self.compiled = False
+            return phase_loss(*args, widths, self.n_layers)
+
+    def on_batch(self, replay_data: ReplayBufferSamples, gamma: float, ent_coef: th.Tensor) -> th.Tensor:
+        """The critic loss on a batch sampled from the buffer (the compiled online update)."""
+        discounts = replay_data.discounts if replay_data.discounts is not None else gamma
+        batch = (replay_data.observations, replay_data.next_observations, replay_data.actions, replay_data.rewards)
+        rows, widths = transition_rows(self.policy, *batch, (1 - replay_data.dones) * discounts)
+        return self(rows, widths, ent_coef)
+
+
+def online_loss(
+    policy: SPEQPolicy,
+    setting: bool | str,
+    per_rollout: int,
+    use_sde: bool,
+    n_target: int | None,
+    current: RowCriticLoss | None = None,
+) -> RowCriticLoss | None:
+    """
+    The online critic loss that ``online_compile`` (``setting``) asks for with ``per_rollout`` critic updates per
+    rollout: a compiled :class:`RowCriticLoss` (``current`` if there is one) where the policy allows it, else
+    ``None``, SB3's eager loss (with a warning when ``online_compile=True`` cannot be honoured).
+    """
+    if not wants_compile(setting, policy.device, per_rollout, ONLINE_COMPILE_MIN_UPDATES):
+        return None
+    reason = row_loss_unsupported(policy, use_sde)
+    if reason is not None:
+        if setting is True:
+            warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
+        return None
+    return current or RowCriticLoss(policy, n_target, compile=True)

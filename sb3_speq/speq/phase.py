@@ -1,4 +1,7 @@
-"""One stabilization phase (Algorithm 1 with G = N): the update loop, the plain reference update and its result."""
+"""
+One stabilization phase (Algorithm 1 with G = N): its settings, the update loop, the plain reference update,
+the fast path (the replay buffer frozen into one device tensor, docs/performance.md) and the phase's result.
+"""
 
 from __future__ import annotations
 
@@ -8,24 +11,78 @@ import time
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_speq.common.diagnostics import q_bias
-from sb3_speq.speq.early_stopping import PhaseCheck, ValidationStats, phase_check
-from sb3_speq.speq.fast_phase import COMPILE_MIN_UPDATES, FastStabilization, fast_path_unsupported, wants_compile
-from sb3_speq.speq.losses import NonFiniteLoss, critic_step
-
-if TYPE_CHECKING:
-    from sb3_speq.speq.speq import SPEQ
+from sb3_speq.common.buffers import transitions
+from sb3_speq.common.diagnostics import CriticModel, q_bias
+from sb3_speq.speq.early_stopping import ConvergenceCheck, ConvergenceStats, EarlyStopping
+from sb3_speq.speq.losses import (
+    COMPILE_MIN_UPDATES,
+    NonFiniteLoss,
+    RowCriticLoss,
+    critic_step,
+    row_loss_unsupported,
+    transition_rows,
+    wants_compile,
+)
+from sb3_speq.speq.policies import SPEQPolicy
 
 #: updates per block: the phase reads its losses (and checks them on GPU) once per block
 BLOCK = 500
 #: ``critic_loss_start`` / ``critic_loss_end`` average this many updates (fewer in a phase of under 1,000)
 LOSS_WINDOW = 500
+#: states per forward pass when freezing the buffer
+_CHUNK = 65_536
+
+
+@dataclass(frozen=True)
+class PhaseSettings:
+    """
+    What a phase reads of its model's settings, read once when the phase starts (``SPEQ.phase_settings``).
+
+    :param n_updates: the paper's N (the most, with ``early_stopping``)
+    :param batch_size: mini-batch size
+    :param tau: the targets' Polyak coefficient
+    :param gamma: the discount factor
+    :param updates: ``"critic"`` (the paper), ``"critic_actor"`` or ``"actor"`` (ablations)
+    :param impl: ``"fast"`` or ``"reference"``
+    :param compile: ``torch.compile`` the fast path's loss: ``True``, ``False`` or ``"auto"``
+    :param early_stopping: the convergence rule (``None``: N updates)
+    :param n_target_critics: RedQ's target subset (``None``: every critic)
+    :param use_sde: whether the actor uses gSDE (no fast path)
+    """
+
+    n_updates: int
+    batch_size: int
+    tau: float
+    gamma: float
+    updates: str = "critic"
+    impl: str = "fast"
+    compile: bool | str = "auto"
+    early_stopping: EarlyStopping | None = None
+    n_target_critics: int | None = None
+    use_sde: bool = False
+
+
+class PhaseModel(CriticModel, Protocol):
+    """What a phase reads of its model: the networks, the buffer and the two updates of the reference path."""
+
+    @property
+    def policy(self) -> SPEQPolicy: ...
+
+    def current_ent_coef(self) -> th.Tensor: ...
+
+    def _critic_loss(self, replay_data: ReplayBufferSamples) -> th.Tensor: ...
+
+    def _actor_update(self, replay_data: ReplayBufferSamples) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -33,10 +90,9 @@ class PhaseStats(Mapping[str, float]):
     """
     What one stabilization phase did: returned by :meth:`SPEQ.stabilize`, given to
     :meth:`StabilizationCallback.on_phase_end` and logged as ``speq/phase_<name>``. A read-only mapping of those
-    names to the figures (``stats["q_bias_before"]``, ``dict(stats)``, ``stats.get("val_best")``), and the same
-    figures as attributes.
+    names to the figures (``stats["q_bias_before"]``, ``dict(stats)``), and the same figures as attributes.
 
-    :param updates: updates made (N, or fewer when early stopping ended the phase)
+    :param updates: updates made (N, or fewer when the convergence rule ended the phase)
     :param seconds: wall time of the phase
     :param compiled: whether the loss ran compiled
     :param critic_loss_start: the mean critic loss of the first ``min(500, updates // 2)`` updates (at least one)
@@ -48,7 +104,7 @@ class PhaseStats(Mapping[str, float]):
     :param mc_return: the discounted Monte-Carlo return the Q-bias is measured against
     :param q_bias_states: the states the Q-bias is measured on (0: no complete episode outlasts the truncation
         margin, or ``VecNormalize``; the Q-bias figures are then NaN)
-    :param validation: early stopping's figures (``None`` without early stopping)
+    :param convergence: the convergence rule's figures (``None`` without ``early_stopping``)
     """
 
     updates: int
@@ -62,7 +118,7 @@ class PhaseStats(Mapping[str, float]):
     normalized_q_bias_after: float
     mc_return: float
     q_bias_states: int
-    validation: ValidationStats | None = None
+    convergence: ConvergenceStats | None = None
 
     @classmethod
     def empty(cls) -> PhaseStats:
@@ -71,20 +127,19 @@ class PhaseStats(Mapping[str, float]):
         return cls(0, 0.0, False, nan, nan, nan, nan, nan, nan, nan, 0)
 
     def as_dict(self) -> dict[str, float]:
-        """The figures by logged name (``speq/phase_<name>``), early stopping's as ``val_*`` and ``stopped_early``."""
-        figures = {key: float(value) for key, value in asdict(self).items() if key != "validation"}
+        """The figures by logged name (``speq/phase_<name>``), the convergence rule's as ``val_*`` and ``stopped_early``."""
+        figures = {key: float(value) for key, value in asdict(self).items() if key != "convergence"}
         figures["updates_per_second"] = self.updates / self.seconds if self.seconds > 0 else 0.0
-        if self.validation is not None:
-            v = self.validation
+        if self.convergence is not None:
+            c = self.convergence
             figures.update(
-                val_first=v.first,
-                val_best=v.best,
-                val_last=v.last,
-                val_best_step=math.nan if v.best_step is None else float(v.best_step),
-                val_checks=float(v.checks),
-                stopped_early=float(v.stopped_early),
-                val_restored=float(v.restored),
-                val_seconds=v.seconds,
+                val_first=c.first,
+                val_best=c.best,
+                val_last=c.last,
+                val_best_step=math.nan if c.best_step is None else float(c.best_step),
+                val_checks=float(c.checks),
+                stopped_early=float(c.stopped_early),
+                val_seconds=c.seconds,
             )
         return figures
 
@@ -103,7 +158,7 @@ class PhaseStats(Mapping[str, float]):
             logger.record(f"speq/phase_{key}", value)
 
     def describe(self, number: int, num_timesteps: int, n_updates: int) -> str:
-        """The phase's line (two with early stopping) for ``verbose >= 1``."""
+        """The phase's line (two with the convergence rule) for ``verbose >= 1``."""
         if self.q_bias_states > 0:
             bias = f"Q-bias {self.q_bias_before:.4g} -> {self.q_bias_after:.4g}"
         else:
@@ -113,97 +168,190 @@ class PhaseStats(Mapping[str, float]):
             f"(timestep {num_timesteps}, critic loss {self.critic_loss_start:.4g} -> {self.critic_loss_end:.4g}, "
             f"{bias}{', compiled' if self.compiled else ''})"
         )
-        v = self.validation
-        if v is None:
+        c = self.convergence
+        if c is None:
             return line
-        if v.best_step is not None:
-            best = f"{v.best:.4g} at update {v.best_step}"
-        elif v.metric == "converged":  # the first change needs a lag's worth of updates behind a check
-            best = "none measured: no check had the lag's updates behind it"
-        else:
-            best = "none after the warm-up"
-        ended = f"stopped early after {self.updates} of {n_updates}" if v.stopped_early else f"ran all {self.updates}"
-        restored = ", best critics restored" if v.restored else ""
-        return f"{line}\n  validation {v.metric}: {v.first:.4g} -> best {best} -> {v.last:.4g}; {ended}{restored}"
+        # the first change needs a lag's worth of updates behind a check
+        best = "none measured" if c.best_step is None else f"{c.best:.4g} at update {c.best_step}"
+        ended = f"stopped early after {self.updates} of {n_updates}" if c.stopped_early else f"ran all {self.updates}"
+        return f"{line}\n  critics' change: {c.first:.4g} -> smallest {best} -> {c.last:.4g}; {ended}"
 
 
-def reference_update(
-    model: SPEQ, check_finite: bool = True, updates: str = "critic", positions: np.ndarray | None = None
-) -> th.Tensor:
+def fast_path_unsupported(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> str | None:
+    """Why :class:`FastStabilization` cannot run this phase (``None``: it can)."""
+    if type(buffer) not in (ReplayBuffer, DictReplayBuffer):
+        return f"replay buffer class {type(buffer).__name__}"
+    if buffer.optimize_memory_usage:  # type: ignore[union-attr]
+        return "optimize_memory_usage=True"
+    if settings.updates != "critic":
+        return f"stabilization_updates={settings.updates!r}"
+    return row_loss_unsupported(policy, settings.use_sde)
+
+
+def phase_paths(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> dict[str, Any]:
+    """The path a phase takes (``"fast"`` or ``"reference"``), why not the fast one when asked, and whether compiled."""
+    fallback = fast_path_unsupported(policy, buffer, settings) if settings.impl == "fast" else None
+    return {
+        "phase_path": "fast" if settings.impl == "fast" and fallback is None else "reference",
+        "phase_fallback": fallback,
+        "phase_compile": wants_compile(settings.compile, policy.device, settings.n_updates, COMPILE_MIN_UPDATES),
+    }
+
+
+def reference_update(model: PhaseModel, settings: PhaseSettings, check_finite: bool = True) -> th.Tensor:
     """
-    One stabilization update written plainly with SB3's pieces: ``updates`` is ``"critic"`` (the
-    paper) or an ablation, ``positions`` the buffer positions to draw from (``None``: all). Raises
-    :class:`NonFiniteLoss` before stepping on a non-finite loss if ``check_finite``; returns the loss.
+    One stabilization update written plainly with SB3's pieces: ``settings.updates`` is ``"critic"`` (the paper)
+    or an ablation. Raises :class:`NonFiniteLoss` before stepping on a non-finite loss if ``check_finite``;
+    returns the loss.
     """
-    buffer = model.replay_buffer
-    assert buffer is not None
-    if positions is None:
-        replay_data = buffer.sample(model.batch_size, env=model._vec_normalize_env)
-    else:
-        batch_inds = positions[np.random.randint(0, len(positions), size=model.batch_size)]
-        replay_data = buffer._get_samples(batch_inds, env=model._vec_normalize_env)
-    loss = th.tensor(0.0 if updates == "actor" else math.nan)
-    if updates in ("critic", "critic_actor"):
+    assert model.replay_buffer is not None
+    replay_data = model.replay_buffer.sample(settings.batch_size, env=model._vec_normalize_env)
+    loss = th.tensor(0.0 if settings.updates == "actor" else math.nan)
+    if settings.updates in ("critic", "critic_actor"):
         loss = model._critic_loss(replay_data)
-        critic = model.critic
-        critic_step(loss, critic.optimizer, critic.parameters(), model.critic_target.parameters(), model.tau, check_finite)
-    if updates in ("critic_actor", "actor"):
+        critic, target = model.policy.critic, model.policy.critic_target
+        critic_step(loss, critic.optimizer, critic.parameters(), target.parameters(), settings.tau, check_finite)
+    if settings.updates in ("critic_actor", "actor"):
         model._actor_update(replay_data)
     return loss.detach()
 
 
+class FastStabilization:
+    """
+    The fast path of a phase: the buffer frozen into one device tensor of :func:`transition_rows` (exact in
+    distribution, since the actor cannot change during a phase), one gather per mini-batch, the loss a
+    :class:`RowCriticLoss`.
+
+    :param model: the model whose critics the phase trains
+    :param settings: the phase's settings
+    :param compile: run the loss compiled
+    """
+
+    def __init__(self, model: PhaseModel, settings: PhaseSettings, compile: bool = False):
+        buffer = model.replay_buffer
+        reason = fast_path_unsupported(model.policy, buffer, settings)
+        if reason is not None:
+            raise ValueError(f"the fast stabilization path does not support {reason}")
+        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
+        self.loss = RowCriticLoss(model.policy, settings.n_target_critics, compile)
+        self.optimizer = model.policy.critic.optimizer
+        self.device = model.policy.device
+        self.batch_size = settings.batch_size
+        self.tau = settings.tau
+        self.ent_coef = model.current_ent_coef()
+        self.n_envs = buffer.n_envs
+        self.upper_bound = buffer.size()
+        self.table, self.widths = self._freeze(model.policy, buffer, model._vec_normalize_env, settings.gamma)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the loss runs compiled (False after a failed compilation)."""
+        return self.loss.compiled
+
+    @th.no_grad()
+    def _freeze(
+        self, policy: SPEQPolicy, buffer: ReplayBuffer | DictReplayBuffer, vec_normalize: VecNormalize | None, gamma: float
+    ) -> tuple[th.Tensor, tuple[int, ...]]:
+        pos = np.repeat(np.arange(self.upper_bound), self.n_envs)
+        env = np.tile(np.arange(self.n_envs), self.upper_bound)
+        chunks = []
+        for start in range(0, len(pos), _CHUNK):
+            part = slice(start, start + _CHUNK)
+            data = transitions(buffer, pos[part], env[part], vec_normalize)
+            obs = obs_as_tensor(data["obs"], self.device)
+            next_obs = obs_as_tensor(data["next_obs"], self.device)
+            actions, rewards = (th.as_tensor(data[key], device=self.device) for key in ("actions", "rewards"))
+            discounts = gamma * (1.0 - th.as_tensor(data["dones"], device=self.device))
+            rows, widths = transition_rows(policy, obs, next_obs, actions, rewards, discounts)
+            chunks.append(rows)
+        return th.cat(chunks), widths
+
+    def sample_indices(self) -> th.Tensor:
+        """
+        Row indices of one uniform mini-batch over the buffer: on CPU drawn as SB3's ``ReplayBuffer.sample`` draws
+        them (the same batches for a seed), on GPU on the device.
+        """
+        if self.device.type == "cpu":
+            batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
+            if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream
+                return th.from_numpy(batch_inds)
+            env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
+            return th.from_numpy(batch_inds * self.n_envs + env_inds)
+        picks = th.randint(0, self.upper_bound, (self.batch_size,), device=self.device)
+        return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
+
+    def step(self, check_finite: bool = True) -> th.Tensor:
+        """One update on a uniform mini-batch of the buffer; returns the loss."""
+        return self.update(self.sample_indices(), check_finite)
+
+    def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
+        """One critic update on the frozen buffer's rows ``indices`` (:func:`reference_update`'s)."""
+        loss = self.loss(self.table.index_select(0, indices), self.widths, self.ent_coef)
+        critic_step(loss, self.optimizer, self.loss.params, self.loss.target_params, self.tau, check_finite)
+        return loss.detach()
+
+
 class Phase:
     """
-    One stabilization phase of ``model``: :meth:`run` makes up to ``n_updates`` (N) updates, fewer when early
-    stopping ends it, on the fast path where it applies, and returns a :class:`PhaseStats`. It changes the
-    networks and their modes only (back to eval mode when it ends, even when an update fails); ``applied``
-    counts the updates made, for the model's counters.
+    One stabilization phase of ``model``: :meth:`run` makes up to N updates, fewer when the convergence rule ends
+    it, on the fast path where it applies, and returns a :class:`PhaseStats`. It changes the networks and their
+    modes only (back to eval mode when it ends, even when an update fails); ``applied`` counts the updates made,
+    for the model's counters.
 
-    :param model: the SPEQ model (its settings are read once, here)
-    :param n_updates: the paper's N
+    :param model: the model whose networks the phase trains
+    :param settings: the phase's settings, read from the model once
     :param number: the phase's number, for its progress bar
     :param progress_bar: show a progress bar over the updates
     """
 
-    def __init__(self, model: SPEQ, n_updates: int, number: int, progress_bar: bool = False):
+    def __init__(self, model: PhaseModel, settings: PhaseSettings, number: int, progress_bar: bool = False):
         self.model = model
-        self.n_updates = n_updates
+        self.settings = settings
         self.number = number
         self.progress_bar = progress_bar
-        self.stabilization_updates = model.stabilization_updates
-        self.early_stopping = model.early_stopping
-        self.device = model.device
+        paths = phase_paths(model.policy, model.replay_buffer, settings)
         #: why the fast path cannot run this phase (``None``: it runs, or the reference path was asked for)
-        self.fallback = fast_path_unsupported(model) if model.stabilization_impl == "fast" else None
-        self.fast_path = model.stabilization_impl == "fast" and self.fallback is None
-        self.compile = wants_compile(model.stabilization_compile, self.device, n_updates, COMPILE_MIN_UPDATES)
+        self.fallback: str | None = paths["phase_fallback"]
+        self.fast_path = paths["phase_path"] == "fast"
+        self.compile: bool = paths["phase_compile"]
         #: updates applied so far, counted even when the phase stops on an error or Ctrl-C
         self.applied = 0
-        self.losses = th.full((n_updates,), math.nan, device=self.device)
+        self.losses = th.full((settings.n_updates,), math.nan, device=model.policy.device)
 
     def run(self) -> PhaseStats:
         """Run the phase and return what it did."""
-        model = self.model
+        model, settings = self.model, self.settings
         bias_before = q_bias(model)
         start = time.perf_counter()
         fast: FastStabilization | None = None
         pbar = None
         try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), nothing stays attached
-            with update_modes(model, critic_only=self.stabilization_updates == "critic"):
+            with update_modes(model.policy, critic_only=settings.updates == "critic"):
                 pbar = self._progress_bar()
-                fast = FastStabilization(model, compile=self.compile) if self.fast_path else None
-                check = phase_check(model, self.early_stopping, self.n_updates) if self.early_stopping else None
-                if check is not None:
-                    check.check(0)
+                fast = FastStabilization(model, settings, compile=self.compile) if self.fast_path else None
+                check = self._convergence_check()
                 done = self._updates(fast, check, pbar)
-                validation = check.finish(done) if check is not None else None
         finally:
             if fast is not None:
                 fast.optimizer.zero_grad(set_to_none=True)
             if pbar is not None:
                 pbar.close()
         compiled = fast is not None and fast.compiled  # compilation can fail and fall back
-        return self._stats(done, time.perf_counter() - start, compiled, bias_before, validation)
+        convergence = check.finish() if check is not None else None
+        return self._stats(done, time.perf_counter() - start, compiled, bias_before, convergence)
+
+    def _convergence_check(self) -> ConvergenceCheck | None:
+        """The convergence rule's check of this phase, its first values taken (``None``: no rule)."""
+        rule = self.settings.early_stopping
+        if rule is None:
+            return None
+        buffer = self.model.replay_buffer
+        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
+        check = ConvergenceCheck(
+            self.model.policy.critic, buffer, self.model._vec_normalize_env, rule, self.settings.n_updates
+        )
+        check.check(0)
+        return check
 
     def _progress_bar(self) -> Any:
         """A progress bar over the phase's updates, if asked for."""
@@ -211,10 +359,10 @@ class Phase:
             return None
         from tqdm.rich import tqdm
 
-        return tqdm(total=self.n_updates, desc=f"stabilization {self.number}", leave=False)
+        return tqdm(total=self.settings.n_updates, desc=f"stabilization {self.number}", leave=False)
 
     def _stats(
-        self, done: int, seconds: float, compiled: bool, bias_before: dict[str, float], validation: ValidationStats | None
+        self, done: int, seconds: float, compiled: bool, bias_before: dict[str, float], convergence: ConvergenceStats | None
     ) -> PhaseStats:
         """What the phase did, its losses averaged over the first and the last windows of its updates."""
         bias_after = q_bias(self.model)
@@ -232,21 +380,20 @@ class Phase:
             normalized_q_bias_after=bias_after["normalized_bias"],
             mc_return=bias_after["mc_return"],
             q_bias_states=int(bias_after["n_states"]),
-            validation=validation,
+            convergence=convergence,
         )
 
-    def _updates(self, fast: FastStabilization | None, check: PhaseCheck | None, pbar: Any) -> int:
-        """The update loop: N updates, a stop rule's check every ``check_freq`` and at N; returns the updates made."""
-        n = self.n_updates
+    def _updates(self, fast: FastStabilization | None, check: ConvergenceCheck | None, pbar: Any) -> int:
+        """The update loop: N updates, the convergence check every ``check_freq`` and at N; returns the updates made."""
+        n = self.settings.n_updates
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
         # on GPU that would synchronise every update, so losses stay on the device, read once per block.
-        check_finite = self.device.type == "cpu"
-        positions = check.train_positions if check is not None else None  # held out of every batch
+        check_finite = self.model.policy.device.type == "cpu"
         check_freq = check.settings.check_freq if check is not None else n
         if fast is not None:  # the update, chosen once
-            update = functools.partial(fast.step, check_finite, positions)
+            update = functools.partial(fast.step, check_finite)
         else:
-            update = functools.partial(reference_update, self.model, check_finite, self.stabilization_updates, positions)
+            update = functools.partial(reference_update, self.model, self.settings, check_finite)
         read = 0  # the updates whose losses were read
         for done in range(1, n + 1):
             try:
@@ -269,21 +416,21 @@ class Phase:
         losses = self.losses[start:end].cpu().numpy()
         bad = np.flatnonzero(~np.isfinite(losses))
         if bad.size > 0:
-            where = f"at update {start + int(bad[0]) + 1} of {self.n_updates}"
+            where = f"at update {start + int(bad[0]) + 1} of {self.settings.n_updates}"
             raise NonFiniteLoss(f"critic loss is {losses[bad[0]]} {where} (on GPU the block up to it was applied)")
 
 
 @contextmanager
-def update_modes(model: SPEQ, critic_only: bool) -> Iterator[None]:
+def update_modes(policy: SPEQPolicy, critic_only: bool) -> Iterator[None]:
     """
     The networks' modes of a phase: the critics in training mode (dropout on), the target's as configured, the
     actor frozen in eval mode for critic-only phases; eval mode again after, whatever happens.
     """
     try:
-        model.policy.set_training_mode(True)
-        model.critic_target.set_training_mode(model.policy.target_dropout)
+        policy.set_training_mode(True)
+        policy.critic_target.set_training_mode(policy.target_dropout)
         if critic_only:
-            model.actor.set_training_mode(False)
+            policy.actor.set_training_mode(False)
         yield
     finally:
-        model.policy.set_training_mode(False)
+        policy.set_training_mode(False)

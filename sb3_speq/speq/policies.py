@@ -17,8 +17,8 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 from torch.nn import functional as F
 
+from sb3_speq.common.checks import check_choice, check_number
 from sb3_speq.common.dropout import MaskSampler
-from sb3_speq.speq.checks import check_choice, check_number
 
 DROPOUT_METHODS = ("auto", "sparse", "torch")
 #: ``nn.LayerNorm``'s default epsilon

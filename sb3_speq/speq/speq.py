@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -12,52 +11,25 @@ from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFreq
-from stable_baselines3.common.utils import configure_logger, polyak_update
-from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.common.utils import polyak_update
 
+from sb3_speq.common.checks import init_arguments
 from sb3_speq.common.dropout import MaskSampler
-from sb3_speq.speq import losses
-from sb3_speq.speq.callbacks import StabilizationCallback, find_callbacks
-from sb3_speq.speq.checks import check_number, check_settings, init_arguments
+from sb3_speq.speq import losses, schedule
+from sb3_speq.speq.checks import check_settings
 from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.fast_phase import (
-    COMPILE_MIN_UPDATES,
-    ONLINE_COMPILE_MIN_UPDATES,
-    RowCriticLoss,
-    fast_path_unsupported,
-    row_loss_unsupported,
-    transition_rows,
-    wants_compile,
-)
-from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, critic_step, target_subset, td_target
-from sb3_speq.speq.phase import Phase, PhaseStats
+from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, RowCriticLoss
+from sb3_speq.speq.phase import PhaseSettings, phase_paths
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
-from sb3_speq.speq.schedule import (
-    LEARNING_STARTS,
-    STABILIZATION_FREQ,
-    STABILIZATION_STEPS,
-    PhaseSchedule,
-    check_rollout,
-    phases_due,
-)
+from sb3_speq.speq.stabilization import OfflineStabilization
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
-#: the counters logged under ``speq/`` after each rollout and phase
-COUNTERS = (
-    "total_gradient_steps",
-    "n_stabilization_phases",
-    "critic_updates_online",
-    "critic_updates_stabilization",
-    "actor_updates",
-)
 
-
-class SPEQ(SAC):
+class SPEQ(OfflineStabilization, SAC):
     """
     Offline Stabilization Phases for Efficient Q-Learning (SPEQ): SAC at an update-to-data ratio of 1
     with dropout + LayerNorm critics (as in DroQ) and, every ``stabilization_freq`` env steps (F), an
@@ -104,7 +76,8 @@ class SPEQ(SAC):
     :param actor_q_reduction: the actor loss's reduction over critics: ``"mean"`` (the authors') or ``"min"`` (SB3)
     :param n_target_critics: RedQ's target minimum over a random subset of this many critics (``None``: all)
     :param exploration: ``"sample"`` (SAC, the paper) or ``"mean"`` (the mean action plus ``action_noise``: SMR)
-    :param early_stopping: adaptive phases (not in the paper): an :class:`~sb3_speq.speq.early_stopping.EarlyStopping`
+    :param early_stopping: adaptive phases (not in the paper): the convergence rule's
+        :class:`~sb3_speq.speq.early_stopping.EarlyStopping` (or a dict of its fields); N stays the maximum
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy (see :class:`SPEQPolicy`)
@@ -121,13 +94,8 @@ class SPEQ(SAC):
     }
     policy: SPEQPolicy
     early_stopping: EarlyStopping | None
-    #: when the phases run; saved with the model
-    phase_schedule: PhaseSchedule
-    _warned_fallback: bool
     #: the compiled online critic loss (``online_compile``), made on first use
     _row_loss: RowCriticLoss | None
-    #: the StabilizationCallbacks of the current learn(), told about each phase
-    _phase_listeners: list[StabilizationCallback]
 
     def __init__(
         self,
@@ -135,7 +103,7 @@ class SPEQ(SAC):
         env: GymEnv | str,
         learning_rate: float | Schedule = 3e-4,
         buffer_size: int = 1_000_000,
-        learning_starts: int = LEARNING_STARTS,
+        learning_starts: int = schedule.LEARNING_STARTS,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float = 0.99,
@@ -152,8 +120,8 @@ class SPEQ(SAC):
         use_sde: bool = False,
         sde_sample_freq: int = -1,
         use_sde_at_warmup: bool = False,
-        stabilization_freq: int = STABILIZATION_FREQ,
-        stabilization_steps: int = STABILIZATION_STEPS,
+        stabilization_freq: int = schedule.STABILIZATION_FREQ,
+        stabilization_steps: int = schedule.STABILIZATION_STEPS,
         stabilization_impl: str = "fast",
         stabilization_compile: bool | str = "auto",
         stabilization_updates: str = "critic",
@@ -229,38 +197,26 @@ class SPEQ(SAC):
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
         check_settings(vars(self), SPEQPolicy)
 
-    def _schedule_settings(self) -> tuple[int, int, int]:
-        return self.stabilization_freq, self.learning_starts, self.stabilization_steps
-
-    def _check_schedule(self, env: VecEnv) -> None:
-        if self.stabilization_freq and self.stabilization_steps:
-            check_rollout(self.stabilization_freq, self.train_freq, env.num_envs)  # type: ignore[arg-type]
-
-    @property
-    def critic_updates(self) -> int:
-        """Critic mini-batch updates so far, online and in phases (each updates every critic)."""
-        return self.critic_updates_online + self.critic_updates_stabilization
-
-    @property
-    def total_gradient_steps(self) -> int:
-        """Gradient steps as the paper's Table 1 counts them: ``n_critics`` per critic update, one per actor update."""
-        return self.policy.critic.n_critics * self.critic_updates + self.actor_updates
-
-    @property
-    def n_scheduled_phases(self) -> int:
-        """The phases the schedule ran in this run (``stabilize()`` by hand does not count)."""
-        return self.phase_schedule.ran
-
-    @property
-    def pending_stabilization_phases(self) -> int:
-        """Phases the schedule owes at ``num_timesteps`` and has not run (a checkpoint or a stop at a boundary)."""
-        return self.phase_schedule.owed(self.num_timesteps)
-
     def current_ent_coef(self) -> th.Tensor:
         """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
         if self.log_ent_coef is not None:
             return th.exp(self.log_ent_coef.detach())
         return self.ent_coef_tensor
+
+    def phase_settings(self, n_updates: int) -> PhaseSettings:
+        """The settings a phase of ``n_updates`` updates reads, as they stand now."""
+        return PhaseSettings(
+            n_updates=n_updates,
+            batch_size=self.batch_size,
+            tau=self.tau,
+            gamma=self.gamma,
+            updates=self.stabilization_updates,
+            impl=self.stabilization_impl,
+            compile=self.stabilization_compile,
+            early_stopping=self.early_stopping,
+            n_target_critics=self.n_target_critics,
+            use_sde=self.use_sde,
+        )
 
     def effective_paths(self) -> dict[str, Any]:
         """
@@ -270,22 +226,12 @@ class SPEQ(SAC):
         loss ran; ``False`` after a failed compilation) and ``dropout_method`` (``"sparse"``, ``"torch"`` or
         ``"none"``).
         """
-        fallback = fast_path_unsupported(self) if self.stabilization_impl == "fast" else None
         sampler = MaskSampler(self.policy.dropout_rate, self.policy.dropout_method)
         return {
-            "phase_path": "fast" if self.stabilization_impl == "fast" and fallback is None else "reference",
-            "phase_fallback": fallback,
-            "phase_compile": wants_compile(
-                self.stabilization_compile, self.device, self.stabilization_steps, COMPILE_MIN_UPDATES
-            ),
+            **phase_paths(self.policy, self.replay_buffer, self.phase_settings(self.stabilization_steps)),
             "online_compile": self._row_loss is not None and self._row_loss.compiled,
             "dropout_method": "none" if sampler.p == 0.0 else ("sparse" if sampler.sparse(self.device) else "torch"),
         }
-
-    def _record_counters(self) -> None:
-        self.logger.record("train/total_gradient_steps", self.total_gradient_steps)
-        for key in COUNTERS:
-            self.logger.record(f"speq/{key}", getattr(self, key))
 
     def train(self, gradient_steps: int, batch_size: int = 64) -> None:
         """Online SAC updates: ``gradient_steps`` batches, each used ``sample_reuse`` times, actor every ``policy_delay``."""
@@ -304,7 +250,7 @@ class SPEQ(SAC):
                 logs["ent_coef"].append(self.current_ent_coef().item())
                 loss = self._critic_loss(replay_data, self._row_loss)
                 try:
-                    value = critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
+                    value = losses.critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
                 except NonFiniteLoss as error:
                     raise NonFiniteLossError(f"online {error} at timestep {self.num_timesteps}") from None
                 logs["critic_loss"].append(value)
@@ -323,41 +269,27 @@ class SPEQ(SAC):
         self._record_counters()
 
     def _choose_online_loss(self) -> None:
-        """
-        The online critic loss, chosen once per setup and ``learn()``: the compiled :class:`RowCriticLoss` where
-        ``online_compile`` asks for it and the model allows it (``_row_loss``), else SB3's eager loss (``None``).
-        """
+        """The online critic loss, chosen once per setup and ``learn()`` (:func:`~sb3_speq.speq.losses.online_loss`)."""
         # gradient_steps=-1: as many updates as env steps in the rollout (SB3)
         rollout = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else 1
         per_rollout = (self.gradient_steps if self.gradient_steps > 0 else rollout * self.n_envs) * self.sample_reuse
-        if not wants_compile(self.online_compile, self.device, per_rollout, ONLINE_COMPILE_MIN_UPDATES):
-            self._row_loss = None
-            return
-        reason = row_loss_unsupported(self)
-        if reason is not None:
-            if self.online_compile is True:
-                warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
-            self._row_loss = None
-        elif self._row_loss is None:
-            self._row_loss = RowCriticLoss(self, compile=True)
+        settings = (self.online_compile, per_rollout, self.use_sde, self.n_target_critics)
+        self._row_loss = losses.online_loss(self.policy, *settings, current=self._row_loss)
 
     def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
         """
         SAC's critic loss on a batch (SPEQ's critics, RedQ's target subset), online and in the reference phase;
         with ``row_loss``, the same loss as the fast phase computes it (compiled).
         """
-        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         if row_loss is not None:
-            discount = (1 - replay_data.dones) * discounts
-            batch = (replay_data.observations, replay_data.next_observations, replay_data.actions, replay_data.rewards)
-            rows, widths = transition_rows(self, *batch, discount)
-            return row_loss(rows, widths, self.current_ent_coef())
+            return row_loss.on_batch(replay_data, self.gamma, self.current_ent_coef())
+        discounts = replay_data.discounts if replay_data.discounts is not None else self.gamma
         with th.no_grad():
             next_actions, next_log_prob = self.actor.action_log_prob(replay_data.next_observations)
             next_q = th.stack(self.critic_target(replay_data.next_observations, next_actions))
-            subset = target_subset(next_q.shape[0], self.n_target_critics, next_q.device)
+            subset = losses.target_subset(next_q.shape[0], self.n_target_critics, next_q.device)
             discount = (1 - replay_data.dones) * discounts
-            target_q = td_target(
+            target_q = losses.td_target(
                 replay_data.rewards, discount, next_q, next_log_prob.reshape(-1, 1), self.current_ent_coef(), subset
             )
         return losses.critic_loss(th.stack(self.critic(replay_data.observations, replay_data.actions)), target_q)
@@ -387,76 +319,6 @@ class SPEQ(SAC):
         actor_loss.backward(inputs=self._actor_params)
         self.actor.optimizer.step()
 
-    def stabilize(self, n_updates: int, progress_bar: bool = False) -> PhaseStats:
-        """
-        One offline stabilization phase: ``n_updates`` critic updates on the replay buffer as it stands,
-        actor and alpha frozen, targets Polyak-updated after each, the critics' optimizer shared with
-        online training. A phase run by hand counts in ``n_stabilization_phases``, not in the schedule.
-
-        :param n_updates: number of critic updates (the paper's N)
-        :param progress_bar: show a progress bar over the updates
-        :return: what the phase did, logged as ``speq/phase_*`` (listed in docs/speq.md)
-        """
-        check_number("n_updates", n_updates, 0, integer=True)
-        if self.replay_buffer is None or self.replay_buffer.size() == 0:
-            raise RuntimeError("stabilize() needs a non-empty replay buffer: collect transitions first")
-        if getattr(self, "_logger", None) is None:
-            # a model loaded (or built) without learn(): SB3 configures the logger in learn()
-            self.set_logger(configure_logger(self.verbose, self.tensorboard_log, "SPEQ"))
-        if n_updates == 0:  # nothing to do is not a phase
-            return PhaseStats.empty()
-        phase = Phase(self, n_updates, self.n_stabilization_phases + 1, progress_bar)
-        if phase.fallback is not None and self.verbose >= 1 and not self._warned_fallback:
-            print(f"SPEQ: stabilization uses the reference path ({phase.fallback})")
-            self._warned_fallback = True
-        try:
-            stats = phase.run()
-        except NonFiniteLoss as error:
-            raise NonFiniteLossError(f"{error} in stabilization phase {phase.number}; training stopped") from None
-        finally:  # what was applied counts, even on an error or Ctrl-C: the phase's updates, of the kinds it makes
-            if self.stabilization_updates != "actor":
-                self.critic_updates_stabilization += phase.applied
-            if self.stabilization_updates != "critic":
-                self.actor_updates += phase.applied
-        self.n_stabilization_phases += 1
-        stats.record(self.logger)
-        self._record_counters()
-        if self.verbose >= 1:
-            print(stats.describe(phase.number, self.num_timesteps, n_updates))
-        return stats
-
-    def _run_scheduled_phases(self) -> None:
-        """Run the phases due at ``num_timesteps``; tell each :class:`StabilizationCallback` of ``learn()``."""
-        schedule = self.phase_schedule
-        while schedule.owed(self.num_timesteps) > 0:
-            if self.replay_buffer is None or self.replay_buffer.size() == 0:
-                warnings.warn(
-                    f"SPEQ: {schedule.owed(self.num_timesteps)} pending stabilization phase(s) dropped: the replay "
-                    "buffer is empty (load it with load_replay_buffer() before learn() to run them)"
-                )
-                schedule.drop(self.num_timesteps)
-                return
-            stats = self.stabilize(self.stabilization_steps, progress_bar=self._phase_progress_bar)
-            schedule.ran += 1
-            for listener in self._phase_listeners:
-                listener.on_phase_end(stats)
-
-    def _init_callback(self, callback: MaybeCallback, progress_bar: bool = False) -> BaseCallback:
-        callback = super()._init_callback(callback, progress_bar)
-        # the model runs the schedule; every StabilizationCallback in the tree hears about each phase, once
-        found = [c for c in find_callbacks(callback) if isinstance(c, StabilizationCallback)]
-        self._phase_listeners = list({id(c): c for c in found}.values())
-        self._phase_progress_bar = progress_bar or any(c.progress_bar for c in self._phase_listeners)
-        return callback
-
-    def collect_rollouts(self, *args: Any, **kwargs: Any) -> Any:
-        # phases owed from before this rollout (a checkpoint), then those of its steps, before the update
-        self._run_scheduled_phases()
-        rollout = super().collect_rollouts(*args, **kwargs)
-        if rollout.continue_training:
-            self._run_scheduled_phases()
-        return rollout
-
     def learn(
         self: SelfSPEQ,
         total_timesteps: int,
@@ -467,17 +329,9 @@ class SPEQ(SAC):
         progress_bar: bool = False,
     ) -> SelfSPEQ:
         # F, learning_starts, N or any setting set as an attribute since the constructor: checked as it checks them,
-        # before any step; the schedule's settings count from now
+        # before any step
         self._check_settings()
-        if self.env is not None:
-            self._check_schedule(self.env)
         self._choose_online_loss()
-        self.phase_schedule.reschedule(*self._schedule_settings(), self.num_timesteps)
-        if reset_num_timesteps:
-            # a new run counts from step 0 (as SB3 is about to); a phase owed when the last run stopped (a
-            # checkpoint at a boundary, continued with RL Zoo's -i) runs first
-            self.phase_schedule.restart(self.num_timesteps)
-            self.num_timesteps = 0
         return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
 
     def _sample_action(
@@ -493,26 +347,11 @@ class SPEQ(SAC):
             scaled_action = np.clip(scaled_action + action_noise(), -1, 1)
         return self.policy.unscale_action(scaled_action), scaled_action
 
-    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
-        super().set_env(env, force_reset)
-        if self.env is not None:
-            self._check_schedule(self.env)
-
     def _setup_model(self) -> None:
         # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
         self._check_settings()
-        settings = self._schedule_settings()
-        if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
-            self.phase_schedule = PhaseSchedule(*settings, ran=phases_due(self.num_timesteps, *settings))
-        else:  # a loaded model: its overrides keep the phases it owes
-            self.phase_schedule.reschedule(*settings, self.num_timesteps)
         super()._setup_model()
-        if self.env is not None:
-            self._check_schedule(self.env)
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
-        self._phase_listeners: list[StabilizationCallback] = []
-        self._phase_progress_bar = False
-        self._warned_fallback = False
         self._row_loss = None
         self._choose_online_loss()
         if type(self.ent_coef_optimizer) is th.optim.Adam and self.log_ent_coef is not None:
@@ -537,9 +376,8 @@ class SPEQ(SAC):
         return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)
 
     def _excluded_save_params(self) -> list[str]:
-        # rebuilt from the policy and the callbacks of each learn(), never saved
-        excluded = ["_warned_fallback", "_actor_params", "_phase_listeners", "_phase_progress_bar", "_row_loss"]
-        return [*super()._excluded_save_params(), *excluded]
+        # rebuilt from the policy, never saved
+        return [*super()._excluded_save_params(), "_actor_params", "_row_loss"]
 
 
 __all__ = ["SPEQ", "NonFiniteLossError"]

@@ -35,10 +35,9 @@ STABILIZATION_STEPS_RANGE = (1_000, 150_000)
 DROPOUT_RATE_RANGE = (1e-4, 0.2)
 LEARNING_RATE_RANGE = (1e-4, 1e-3)
 BATCH_SIZES = (64, 128, 256, 512)
-#: early stopping's patience (scaled with the budget like N), when it is configured, and what its rule reads:
-#: the held-out rule's min_delta, the convergence rule's tolerance (its study swept 0.005 to 0.05)
+#: the convergence rule's patience (scaled with the budget like N), when it is configured, and its tolerance
+#: (its study swept 0.005 to 0.05)
 PATIENCE_RANGE = (1_000, 30_000)
-MIN_DELTA_RANGE = (0.0, 0.05)
 TOLERANCE_RANGE = (0.003, 0.05)
 
 
@@ -59,8 +58,8 @@ def phase_ranges(n_timesteps: int | None, n_envs: int = 1) -> tuple[tuple[int, i
 def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additional_args: dict) -> dict[str, Any]:
     """
     SPEQ arguments for an Optuna trial (RL Zoo's ``HYPERPARAMS_SAMPLER``): F, N, dropout, learning rate, batch size
-    and, with ``early_stopping`` configured, ``early_stopping.patience`` and what its rule reads (``.tolerance``
-    for the convergence rule, ``.min_delta`` for the held-out one); not the ``-params`` keys.
+    and, with ``early_stopping`` configured, the convergence rule's ``early_stopping.patience`` and
+    ``early_stopping.tolerance``; not the ``-params`` keys.
     """
     experiment = EXPERIMENT.get() or {}
     pinned: set[str] = set(experiment.get("pinned", ()))
@@ -77,10 +76,7 @@ def sample_speq_params(trial: optuna.Trial, n_actions: int, n_envs: int, additio
         scale = steps_range[1] / STABILIZATION_STEPS_RANGE[1]
         low, high = (max(int(v * scale), 1) for v in PATIENCE_RANGE)
         params["early_stopping.patience"] = trial.suggest_int("early_stopping.patience", low, high, log=True)
-        if stopping.get("metric", "td") == "converged":
-            params["early_stopping.tolerance"] = trial.suggest_float("early_stopping.tolerance", *TOLERANCE_RANGE, log=True)
-        else:
-            params["early_stopping.min_delta"] = trial.suggest_float("early_stopping.min_delta", *MIN_DELTA_RANGE)
+        params["early_stopping.tolerance"] = trial.suggest_float("early_stopping.tolerance", *TOLERANCE_RANGE, log=True)
     hyperparams = convert_speq_params(params, experiment.get("early_stopping"))
     if "stabilization_freq" in hyperparams:
         hyperparams["stabilization_freq"] = max(hyperparams["stabilization_freq"], n_envs)

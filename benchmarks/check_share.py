@@ -1,11 +1,9 @@
 """
-Share of an adaptive phase's time spent checking (docs/adaptive.md): Hopper-v5-sized critics, 10,000
-updates checked every 1,000 (patience too large to stop), on a 20k and a 100k buffer of random
-transitions; compiled phase, one thread, medians of 3 phases. ``--metric td`` (the default) times the
-held-out validation, ``--metric converged`` the convergence rule's probe batch.
+Share of an adaptive phase's time spent on the convergence rule's checks (docs/adaptive.md): Hopper-v5-sized
+critics, 10,000 updates checked every 1,000 (a tolerance never reached: no stop), on a 20k and a 100k buffer
+of random transitions; compiled phase, one thread, medians of 3 phases.
 
-    python benchmarks/validation_share.py
-    python benchmarks/validation_share.py --metric converged
+    python benchmarks/check_share.py
 """
 
 from __future__ import annotations
@@ -20,14 +18,13 @@ from sb3_speq import SPEQ
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--metric", choices=["td", "converged"], default="td")
     parser.add_argument("--buffers", type=int, nargs="+", default=[20_000, 100_000], help="buffer sizes")
     parser.add_argument("--updates", type=int, default=10_000, help="updates per phase")
     parser.add_argument("--repeats", type=int, default=3, help="phases per buffer (the median is printed)")
     args = parser.parse_args()
     th.set_num_threads(1)
     # a tolerance the change never gets under: the rule checks all through the phase
-    rule = {"metric": "converged", "tolerance": 1e-12} if args.metric == "converged" else {}
+    rule = {"tolerance": 1e-12}
     for n_buf in args.buffers:
         model = SPEQ(
             "MlpPolicy",
@@ -44,7 +41,7 @@ def main() -> None:
         stats = [model.stabilize(args.updates) for _ in range(args.repeats)]
         shares = [s["val_seconds"] / s["seconds"] for s in stats]
         print(
-            f"{args.metric}, buffer {n_buf:,}: {args.updates:,} updates, {stats[-1]['val_checks']:.0f} checks, "
+            f"buffer {n_buf:,}: {args.updates:,} updates, {stats[-1]['val_checks']:.0f} checks, "
             f"share of the phase's time median {np.median(shares):.2%} ({', '.join(f'{x:.2%}' for x in shares)}); "
             f"last phase {stats[-1]['seconds']:.1f} s, checking {stats[-1]['val_seconds']:.2f} s",
             flush=True,
