@@ -6,13 +6,20 @@ nav:
   - Home: index.md
   - SPEQ: speq.md
   - Phases: phases.md
-  - Adaptive stabilization:
-      - Guide: adaptive.md
-      - The convergence rule's study: convergence_study.md
-      - What did not work, the held-out rule: held_out_rule.md
+  - Adaptive stabilization: adaptive.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
-  - Reproducing the paper: results.md
+  - Results:
+      - Summary: results.md
+      - Against DroQ: results/against_droq.md
+      - The four environments: results/four_envs.md
+      - Hopper-v5 in depth: results/hopper.md
+      - Ant-v5: results/ant.md
+      - Against CrossQ: results/crossq.md
+      - The convergence rule: results/convergence.md
+      - "What did not work: the held-out rule": results/held_out_rule.md
+      - CPU scale: results/cpu_scale.md
+      - The harness: results/harness.md
   - API reference: api.md
 plugins:
   - search
@@ -27,7 +34,12 @@ plugins:
             separate_signature: true
             merge_init_into_class: true
             heading_level: 3
+validation:
+  anchors: warn
 markdown_extensions:
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
   - tables
   - admonition
   - toc:

@@ -50,7 +50,7 @@ def example(page: str, index: int) -> str:
 
 def _examples() -> list[tuple[str, int, str]]:
     found = []
-    for page in sorted((ROOT / "docs").glob("*.md")):
+    for page in sorted([*(ROOT / "docs").glob("*.md"), *(ROOT / "docs" / "results").glob("*.md")]):
         blocks = re.findall(r"^```python\n(.*?)^```", page.read_text(), flags=re.MULTILINE | re.DOTALL)
         found += [(page.name, index, code) for index, code in enumerate(blocks)]
     return found
@@ -61,7 +61,7 @@ EXAMPLES = _examples()
 
 def test_the_docs_have_examples() -> None:
     pages = {page for page, _, _ in EXAMPLES}
-    assert {"speq.md", "adaptive.md", "results.md"} <= pages
+    assert {"speq.md", "adaptive.md", "harness.md"} <= pages
 
 
 @pytest.mark.parametrize(("page", "index", "code"), EXAMPLES, ids=[f"{p}-{i}" for p, i, _ in EXAMPLES])

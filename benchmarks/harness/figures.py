@@ -157,6 +157,50 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str, anchors: list
         print(f"wrote {figures / name}")
 
 
+def summary_figure(rows: list[dict], path: Path, plt: Any, minutes_label: str) -> None:
+    """
+    The results page's one figure: per env (columns), score against env steps (top) and against minutes (bottom)
+    for every system, the mean over seeds with a +-1 sample std band.
+    """
+    envs = sorted({r["env"] for r in rows})
+    systems = sorted({r["system"] for r in rows}, key=system_rank)
+    fig, axes = plt.subplots(2, len(envs), figsize=(4.2 * len(envs), 6.6), squeeze=False)
+    for col, env in enumerate(envs):
+        for i, system in enumerate(systems):
+            seeds = sorted({r["seed"] for r in rows if (r["system"], r["env"]) == (system, env)})
+            runs = [
+                sorted(
+                    (r for r in rows if (r["system"], r["env"], r["seed"]) == (system, env, seed)),
+                    key=lambda r: (r["env_steps"], r["gradient_steps"]),
+                )
+                for seed in seeds
+            ]
+            if not runs:
+                continue
+            n = min(len(run) for run in runs)
+            y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
+            label = f"{system}, seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
+            for row, x_key in enumerate(("env_steps", "minutes")):
+                ax = axes[row][col]
+                x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
+                ax.plot(x, y.mean(0), color=f"C{i}", label=label if row == 0 else None)
+                if len(runs) > 1:
+                    std = y.std(0, ddof=1)
+                    ax.fill_between(x, y.mean(0) - std, y.mean(0) + std, color=f"C{i}", alpha=0.15)
+        axes[0][col].set_title(env)
+        axes[0][col].set_xlabel(AXIS_LABELS["env_steps"])
+        axes[1][col].set_xlabel(minutes_label)
+        for row in (0, 1):
+            axes[row][col].set_ylabel(AXIS_LABELS["mean_return"])
+            axes[row][col].grid(alpha=0.3)
+        axes[0][col].legend(fontsize=7)
+    fig.suptitle("score against env steps (top) and minutes (bottom); line: mean over seeds, band: +-1 sample std")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    print(f"wrote {path}")
+
+
 def log_x(ax: Any) -> None:
     """A log x axis, where a line has a point above 0 (runs that made no update yet have none: the axis stays linear)."""
     if any(np.size(line.get_xdata()) and np.max(line.get_xdata()) > 0 for line in ax.lines):

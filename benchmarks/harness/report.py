@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 from harness.anchors import anchor_table, load_anchors
-from harness.figures import curves, overview
+from harness.figures import curves, overview, summary_figure
 from harness.records import AXIS_LABELS, ORDER, SCORE_RULE, episodes_text, load, load_minutes, measured_minutes, system_rank
 from harness.stats import final_rows
 from harness.tables import (
@@ -62,31 +62,37 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
         "",
     ]
     table, summary = aggregate(final, systems, compared, minutes_label)
-    lines += table
+    sections: dict[str, list[str]] = {"aggregate": table}
     everywhere = [s for s in systems if all(any(k[:2] == (s, e) for k in final) for e in envs)]
     if len(compared) < len(envs) and len(everywhere) >= 2:
         # the systems that ran every env, compared on all of them (normalised by the best of these systems)
-        lines += ["", f"The systems that ran every env ({', '.join(everywhere)}), over all of them:", ""]
-        lines += aggregate(final, everywhere, envs, minutes_label)[0]
-    lines += per_env_table(final, systems, envs)
-    lines += claim_table(final, minutes_path)
+        sections["aggregate"] += ["", f"The systems that ran every env ({', '.join(everywhere)}), over all of them:", ""]
+        sections["aggregate"] += aggregate(final, everywhere, envs, minutes_label)[0]
     budget_rows = budget_runs(rows)
-    lines += budget_table(budget_rows)
-    lines += phase_table(out)
-    lines += phase_variant_table(final)
-    lines += sawtooth_table(main_rows, out)
     anchors = load_anchors(anchors_path) if anchors_path is not None else None
-    if anchors is not None:
-        lines += anchor_table(anchors, final, max(r["env_steps"] for r in main_rows))
+    sections.update(
+        per_env=per_env_table(final, systems, envs),
+        claim=claim_table(final, minutes_path),
+        budget=budget_table(budget_rows),
+        phases=phase_table(out),
+        phase_variants=phase_variant_table(final),
+        sawtooth=sawtooth_table(main_rows, out),
+        anchors=anchor_table(anchors, final, max(r["env_steps"] for r in main_rows)) if anchors is not None else [],
+    )
     if (out / "before_mask_fix" / "runs").is_dir():
-        lines += before_after_table(final, final_rows([r for r in load(out / "before_mask_fix") if not r["budget_of"]]))
-    lines += provenance_table(out)
+        before = final_rows([r for r in load(out / "before_mask_fix") if not r["budget_of"]])
+        sections["before_after"] = before_after_table(final, before)
+    sections["provenance"] = provenance_table(out)
+    for section in sections.values():
+        lines += section
+    write_tables(out / "tables", sections)
     (out / "table1.md").write_text("\n".join(lines) + "\n")
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print("\n".join(lines))
 
     minutes_axis = AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)"
     overview(rows, out, plt, minutes_label=minutes_axis, anchors=anchors)
+    summary_figure(main_rows, figures / "summary.png", plt, minutes_axis)
     # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
     main_systems = [s for s in systems if s.split("+")[0] in ORDER]
     figure_sets = [
@@ -110,3 +116,14 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
         title = "Figure 3: all systems at SPEQ's gradient budget"
         path = figures / "figure3_equal_budget.png"
         curves(plt, budget_rows, "gradient_steps", budget_systems, title, path, AXIS_LABELS["gradient_steps"], budget=True)
+
+
+def write_tables(folder: Path, sections: dict[str, list[str]]) -> None:
+    """Each section of ``table1.md`` as ``<folder>/<name>.md``, the files the results pages include."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for stale in folder.glob("*.md"):
+        stale.unlink()
+    for name, section in sections.items():
+        text = "\n".join(section).strip("\n")
+        if text:
+            (folder / f"{name}.md").write_text(text + "\n")
