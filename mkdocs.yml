@@ -7,6 +7,7 @@ nav:
   - SPEQ: speq.md
   - Phases: phases.md
   - Adaptive stabilization: adaptive.md
+  - SPEQ on CrossQ: speq_crossq.md
   - RL Zoo and Optuna: zoo.md
   - Performance: performance.md
   - Results:

@@ -17,6 +17,7 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_speq.common.checks import check_shared
+from sb3_speq.crossq import SPEQCrossQ
 from sb3_speq.speq.early_stopping import EarlyStopping
 from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
@@ -31,7 +32,9 @@ ENV_SETTINGS: dict[str, dict[str, float]] = {
 }
 
 #: the class each preset's ``algo`` names: every system runs through its own maintained code
-ENGINES: dict[str, type[OffPolicyAlgorithm]] = {"sac": SAC, "crossq": CrossQ, "speq": SPEQ}
+ENGINES: dict[str, type[OffPolicyAlgorithm]] = {"sac": SAC, "crossq": CrossQ, "speq": SPEQ, "speq_crossq": SPEQCrossQ}
+#: the engines whose models run SPEQ's phases (F and N, scaled with the rest)
+PHASED = ("speq", "speq_crossq")
 
 #: RedQ's reference code: an ensemble of 10 plain critics, target minimum over a random subset of 2
 _REDQ = {"n_critics": 10, "dropout_rate": 0.0, "layer_norm": False}
@@ -115,6 +118,13 @@ PRESETS: dict[str, Preset] = {
             policy_kwargs={"net_arch": {"pi": [256, 256], "qf": [256, 256]}},
             env_target_entropy=False,
         ),
+        Preset(
+            "speq_crossq",
+            "CrossQ with critics [256, 256] and SPEQ's phases: N critic updates every F env steps, CrossQ's loss",
+            "speq_crossq",
+            policy_kwargs={"net_arch": {"pi": [256, 256], "qf": [256, 256]}},
+            env_target_entropy=False,
+        ),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
         Preset(
             "speq_no_phases",
@@ -155,7 +165,7 @@ PRESETS: dict[str, Preset] = {
 def scaled_defaults(algo: str, scale: float = 1.0) -> dict[str, int]:
     """The paper's random steps and, for ``algo="speq"``, its F and N (SPEQ's defaults), times ``scale``, at least 1."""
     values = {"learning_starts": LEARNING_STARTS}
-    if algo == "speq":
+    if algo in PHASED:
         values.update(stabilization_freq=STABILIZATION_FREQ, stabilization_steps=STABILIZATION_STEPS)
     return {name: max(int(value * scale), 1) for name, value in values.items()}
 
@@ -252,9 +262,9 @@ def dry_count(preset: str, env_steps: int, learning_starts: int = 0, scale: floa
     n_critics = int(spec.policy_kwargs.get("n_critics", 2))
     online_steps = max(env_steps - learning_starts, 0)
     critic_online = online_steps * int(kw.get("gradient_steps", 1)) * int(kw.get("sample_reuse", 1))
-    actor = critic_online // int(kw.get("policy_delay", 3 if spec.algo == "crossq" else 1))
+    actor = critic_online // int(kw.get("policy_delay", 3 if spec.algo in ("crossq", "speq_crossq") else 1))
     critic_phase = 0
-    if spec.algo == "speq":
+    if spec.algo in PHASED:
         defaults = scaled_defaults("speq", scale)
         freq = int(kw.get("stabilization_freq", defaults["stabilization_freq"]))
         n_updates = int(kw.get("stabilization_steps", defaults["stabilization_steps"]))
@@ -270,7 +280,7 @@ def model_gradient_count(model: OffPolicyAlgorithm) -> GradientCount:
     The updates a trained model really made (SB3's SAC: one critic and one actor update per step; CrossQ: an
     actor update every ``policy_delay`` critic updates).
     """
-    if isinstance(model, SPEQ):
+    if isinstance(model, SPEQ | SPEQCrossQ):
         return GradientCount(model.critic_updates, model.actor_updates, model.critic.n_critics)
     if isinstance(model, CrossQ):
         return GradientCount(model._n_updates, model._n_updates // model.policy_delay, model.critic.n_critics)

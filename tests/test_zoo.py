@@ -158,3 +158,17 @@ def test_continuing_with_a_bad_override_fails_before_training(trained: Path) -> 
     result = subprocess.run(command, cwd=trained, capture_output=True, text=True, timeout=120, env=ENV, check=False)
     assert result.returncode != 0  # it hung for ever before
     assert "early_stopping.check_freq must be an integer >= 1, got 0" in result.stderr
+
+
+def test_speq_on_crossq_trains_and_plays_back_from_the_command_line(tmp_path: Path) -> None:
+    from sb3_speq.crossq import SPEQCrossQ
+
+    params = ["learning_starts:100", "stabilization_freq:200", "stabilization_steps:30"]
+    params += ["policy_kwargs:dict(net_arch=dict(pi=[32], qf=[32]))"]
+    zoo("train", "--algo", "speq_crossq", "--env", "Pendulum-v1", "-n", "400", "-f", "logs", "-params", *params, cwd=tmp_path)
+    model = SPEQCrossQ.load(tmp_path / "logs" / "speq_crossq" / "Pendulum-v1_1" / "Pendulum-v1.zip")
+    assert (model.n_stabilization_phases, model.critic_updates_stabilization) == (2, 60)
+    played = zoo(
+        "enjoy", "--algo", "speq_crossq", "--env", "Pendulum-v1", "-f", "logs", "-n", "200", "--no-render", cwd=tmp_path
+    )
+    assert "Mean reward" in played.stdout

@@ -41,6 +41,7 @@ ORDER = [
     "smr_redq",
     "crossq_small",
     "crossq",
+    "speq_crossq",
     "speq",
     "speq_adaptive",
     "speq_converged",

@@ -154,10 +154,10 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
-    from sb3_speq import SPEQ
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
     from sb3_speq.speq.callbacks import StabilizationCallback
     from sb3_speq.speq.phase import PhaseStats
+    from sb3_speq.speq.stabilization import OfflineStabilization
 
     th.set_num_threads(args["threads"])
     preset, overrides = system, args.get("overrides", {})
@@ -262,7 +262,7 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
 
     max_steps = args["steps"] if budget is None else args["steps"] * 1_000  # stop on the budget instead
     callbacks: list[BaseCallback] = [Evaluate()]
-    if isinstance(model, SPEQ):
+    if isinstance(model, OfflineStabilization):  # SPEQ, and SPEQ's phases on CrossQ
         callbacks.append(EvaluateAfterPhase())
     model.learn(max_steps - model.num_timesteps, callback=callbacks, reset_num_timesteps=not resumed_at)
     # a phase can run after the last step's evaluation (it runs at the end of the rollout): the final

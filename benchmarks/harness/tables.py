@@ -282,7 +282,7 @@ def unrecorded(name: str) -> str:
 
 
 def phase_table(out: Path) -> list[str]:
-    """Per system and env: phases, the updates they made, how many stopped early, validation's share of phase time."""
+    """Per system and env: phases, the updates they made, how many stopped early, the stop rule's share of phase time."""
     by_key: dict[tuple[str, str], list[list[dict]]] = {}
     for (system, env, _), phase_rows in load_phases(out).items():
         by_key.setdefault((system, env), []).append(phase_rows)
@@ -290,13 +290,11 @@ def phase_table(out: Path) -> list[str]:
         return []
     lines = [
         "",
-        "Stabilization phases, per run (mean over seeds; validation share = time validating / phase time; "
+        "Stabilization phases, per run (mean over seeds; checking share = the stop rule's checks' time / phase time; "
         "'-': not recorded by runs made before the column existed):",
         "",
     ]
-    lines += [
-        "| system | env | runs | phases | phase updates | per phase | stopped early | phase minutes | validation share |"
-    ]
+    lines += ["| system | env | runs | phases | phase updates | per phase | stopped early | phase minutes | checking share |"]
     lines += ["|---|---|---|---|---|---|---|---|---|"]
     for (system, env), runs in sorted(by_key.items(), key=lambda kv: (kv[0][1], system_rank(kv[0][0]))):
         updates = [sum(r["updates"] for r in run) for run in runs]

@@ -58,6 +58,8 @@ class PhaseSettings:
     :param early_stopping: the convergence rule (``None``: N updates)
     :param n_target_critics: RedQ's target subset (``None``: every critic)
     :param use_sde: whether the actor uses gSDE (no fast path)
+    :param target_update: Polyak-update the target critics after each update (``False``: the policy has none,
+        as CrossQ's)
     """
 
     n_updates: int
@@ -70,6 +72,7 @@ class PhaseSettings:
     early_stopping: EarlyStopping | None = None
     n_target_critics: int | None = None
     use_sde: bool = False
+    target_update: bool = True
 
 
 class PhaseModel(CriticModel, Protocol):
@@ -209,8 +212,9 @@ def reference_update(model: PhaseModel, settings: PhaseSettings, check_finite: b
     loss = th.tensor(0.0 if settings.updates == "actor" else math.nan)
     if settings.updates in ("critic", "critic_actor"):
         loss = model._critic_loss(replay_data)
-        critic, target = model.policy.critic, model.policy.critic_target
-        critic_step(loss, critic.optimizer, critic.parameters(), target.parameters(), settings.tau, check_finite)
+        critic = model.policy.critic
+        targets = model.policy.critic_target.parameters() if settings.target_update else None
+        critic_step(loss, critic.optimizer, critic.parameters(), targets, settings.tau, check_finite)
     if settings.updates in ("critic_actor", "actor"):
         model._actor_update(replay_data)
     return loss.detach()
@@ -428,7 +432,8 @@ def update_modes(policy: SPEQPolicy, critic_only: bool) -> Iterator[None]:
     """
     try:
         policy.set_training_mode(True)
-        policy.critic_target.set_training_mode(policy.target_dropout)
+        if hasattr(policy, "critic_target"):  # CrossQ's policy has no target network
+            policy.critic_target.set_training_mode(policy.target_dropout)
         if critic_only:
             policy.actor.set_training_mode(False)
         yield

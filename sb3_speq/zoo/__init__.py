@@ -16,8 +16,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-#: algorithm names this package adds to RL Zoo
-ZOO_ALGOS = ("speq",)
+#: algorithm names this package adds to RL Zoo, each with its YAML; the Optuna sampler is SPEQ's
+ZOO_ALGOS = ("speq", "speq_crossq")
 #: the line after which RL Zoo's ``read_hyperparameters`` prints the hyperparameters it read
 _ZOO_HYPERPARAMS_HEADER = "Default hyperparameters for environment"
 
@@ -28,15 +28,17 @@ def hyperparams_path(algo: str = "speq") -> Path:
 
 
 def register() -> None:
-    """Register SPEQ with RL Zoo (idempotent). Requires ``rl_zoo3``."""
+    """Register SPEQ and SPEQ on CrossQ (``speq_crossq``) with RL Zoo (idempotent). Requires ``rl_zoo3``."""
     import rl_zoo3.exp_manager as exp_manager
     import rl_zoo3.hyperparams_opt as hyperparams_opt
     from rl_zoo3.utils import ALGOS
 
     from sb3_speq import SPEQ
+    from sb3_speq.crossq import SPEQCrossQ
     from sb3_speq.zoo.hyperparams_opt import convert_speq_params, sample_speq_params
 
     ALGOS["speq"] = SPEQ
+    ALGOS["speq_crossq"] = SPEQCrossQ
     hyperparams_opt.HYPERPARAMS_SAMPLER["speq"] = sample_speq_params
     hyperparams_opt.HYPERPARAMS_CONVERTER["speq"] = convert_speq_params
     manager = exp_manager.ExperimentManager
@@ -68,7 +70,7 @@ def _for_speq(original: Any, replacement: Any) -> Any:
 
     @functools.wraps(original)
     def method(self: Any, *args: Any) -> Any:
-        return replacement(self, original, *args) if self.algo in ZOO_ALGOS else original(self, *args)
+        return replacement(self, original, *args) if self.algo == "speq" else original(self, *args)
 
     return method
 
