@@ -84,15 +84,17 @@ class SPEQCrossQ(OfflineStabilization, CrossQ):
         self.actor_updates = 0
         super().__init__(policy, env, learning_starts=learning_starts, **kwargs)
 
+    def _check_phases(self) -> None:
+        for name in ("stabilization_freq", "stabilization_steps"):
+            check_number(name, getattr(self, name), 0, integer=True)
+
     def _setup_model(self) -> None:
-        check_number("stabilization_freq", self.stabilization_freq, 0, integer=True)
-        check_number("stabilization_steps", self.stabilization_steps, 0, integer=True)
+        self._check_phases()
         super()._setup_model()
 
     def learn(self: SelfSPEQCrossQ, total_timesteps: int, *args: Any, **kwargs: Any) -> SelfSPEQCrossQ:
         # F and N set as attributes since the constructor are checked as it checks them, before any step
-        check_number("stabilization_freq", self.stabilization_freq, 0, integer=True)
-        check_number("stabilization_steps", self.stabilization_steps, 0, integer=True)
+        self._check_phases()
         return super().learn(total_timesteps, *args, **kwargs)
 
     def phase_settings(self, n_updates: int) -> PhaseSettings:
@@ -107,12 +109,6 @@ class SPEQCrossQ(OfflineStabilization, CrossQ):
             target_update=False,
             use_sde=self.use_sde,
         )
-
-    def current_ent_coef(self) -> th.Tensor:
-        """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
-        if self.log_ent_coef is not None:
-            return th.exp(self.log_ent_coef.detach())
-        return self.ent_coef_tensor
 
     def _critic_loss(self, replay_data: ReplayBufferSamples) -> th.Tensor:
         return crossq_critic_loss(self.policy, replay_data, self.gamma, self.current_ent_coef())

@@ -197,12 +197,6 @@ class SPEQ(OfflineStabilization, SAC):
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
         check_settings(vars(self), SPEQPolicy)
 
-    def current_ent_coef(self) -> th.Tensor:
-        """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
-        if self.log_ent_coef is not None:
-            return th.exp(self.log_ent_coef.detach())
-        return self.ent_coef_tensor
-
     def phase_settings(self, n_updates: int) -> PhaseSettings:
         """The settings a phase of ``n_updates`` updates reads, as they stand now."""
         return PhaseSettings(

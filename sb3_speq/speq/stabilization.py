@@ -8,6 +8,7 @@ from __future__ import annotations
 import warnings
 from typing import Any, TypeVar, cast
 
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
@@ -54,6 +55,14 @@ class OfflineStabilization(OffPolicyAlgorithm):
     _phase_listeners: list[StabilizationCallback]
     _phase_progress_bar: bool
     _warned_fallback: bool
+    log_ent_coef: th.Tensor | None
+    ent_coef_tensor: th.Tensor
+
+    def current_ent_coef(self) -> th.Tensor:
+        """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
+        if self.log_ent_coef is not None:
+            return th.exp(self.log_ent_coef.detach())
+        return self.ent_coef_tensor
 
     def phase_settings(self, n_updates: int) -> PhaseSettings:
         """The settings a phase of ``n_updates`` updates reads, as they stand now."""
