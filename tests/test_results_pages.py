@@ -20,6 +20,7 @@ REPORTS = {
     "ant_diagnosis_100k": MINUTES,
     "ant_nocfrc_100k": [],
     "idp_30k": [],
+    "mask_fix_100k": MINUTES,
 }
 
 
