@@ -1,14 +1,15 @@
 """
 Minutes per 100k and 300k env steps of SB3 SAC, the no-phase control, SPEQ and DroQ (and, asked for,
-sb3-contrib's CrossQ: ``--systems crossq crossq_small``), measured alike:
+sb3-contrib's CrossQ and SPEQ's phases on it: ``--systems crossq crossq_small speq_crossq``), measured alike:
 one process, one machine, the same threads, each system alone, the presets' settings (the YAML's).
 
     python benchmarks/end_to_end.py --envs Hopper-v5 Walker2d-v5 Ant-v5 Humanoid-v5 --threads 1 \\
         --out benchmarks/results/minutes_100k
 
 Each system runs a short horizon: ``--random-steps`` random steps, ``--online-steps`` online steps and,
-for SPEQ, one scheduled phase of ``--phase-updates`` updates at its end (compiled, as the paper's
-N = 75,000 phases are), then a second phase with the compiled update warm. What is timed:
+for SPEQ and ``speq_crossq``, one scheduled phase of ``--phase-updates`` updates at its end (SPEQ's compiled,
+as the paper's N = 75,000 phases are; ``speq_crossq``'s the plain update), then a second phase, warm. What is
+timed:
 
 - ``t_random``: ms per random env step (env step and buffer write);
 - ``t_online``: ms per online env step (env step, buffer write and the UTD online updates), the median
@@ -46,8 +47,11 @@ from sb3_speq.speq.phase import PhaseStats
 from sb3_speq.speq.schedule import phases_due
 
 SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
-#: what ``--systems`` takes: the four above (the default) and sb3-contrib's CrossQ at its width and at SAC's
-CHOICES = [*SYSTEMS, "crossq", "crossq_small"]
+#: what ``--systems`` takes: the four above (the default), sb3-contrib's CrossQ at its width and at SAC's, and
+#: SPEQ's phases on the latter
+CHOICES = [*SYSTEMS, "crossq", "crossq_small", "speq_crossq"]
+#: the systems that run SPEQ's phases, timed with one scheduled phase and one warm phase
+PHASE_SYSTEMS = ("speq", "speq_crossq")
 #: the paper's schedule, which the minutes are scaled to
 RANDOM_STEPS, FREQ, N_UPDATES = 5_000, 10_000, 75_000
 
@@ -84,14 +88,14 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     """One system's short horizon, timed as the module docstring says."""
     horizon = args.random_steps + args.online_steps
     kwargs: dict[str, Any] = {"learning_starts": args.random_steps, "seed": 0, "device": args.device}
-    if system == "speq":
-        # compiled as the paper's N = 75,000 phases are ("auto" compiles from 10,000 updates)
-        compile_phase = args.phase_compile == "on"
-        kwargs.update(stabilization_freq=horizon, stabilization_steps=args.phase_updates, stabilization_compile=compile_phase)
+    if system in PHASE_SYSTEMS:
+        kwargs.update(stabilization_freq=horizon, stabilization_steps=args.phase_updates)
+    if system == "speq":  # compiled as the paper's N = 75,000 phases are ("auto" compiles from 10,000 updates)
+        kwargs.update(stabilization_compile=args.phase_compile == "on")
     model = make_model(system, env_id, **kwargs)
     clock, phases = StepClock(), PhaseClock()
     start = time.perf_counter()
-    model.learn(horizon, callback=[clock, phases] if system.startswith("speq") else [clock])
+    model.learn(horizon, callback=[clock, phases] if system in PHASE_SYSTEMS else [clock])
     total = time.perf_counter() - start
     times = np.array([start, *clock.times])
     steps = np.diff(times)  # step i: the env step (and the update of step i - 1)
@@ -103,7 +107,7 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
     online_compiled = isinstance(model, SPEQ) and model.effective_paths()["online_compile"]
     if online_compiled:  # compiled in the first online update (SPEQ's UTD 1 stays eager: its phases compile)
         row.update(compile=max(float(online[0]) - t_online, 0.0))
-    if system == "speq":
+    if system in PHASE_SYSTEMS:
         (first,) = phases.seconds
         warm = cast(SPEQ, model).stabilize(args.phase_updates)["seconds"]
         row.update(t_update=1e3 * warm / args.phase_updates, compile=max(first - warm, 0.0))
@@ -116,8 +120,11 @@ def time_system(system: str, env_id: str, args: argparse.Namespace) -> dict[str,
 def machine() -> str:
     try:
         lscpu = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        name = next(line.split(":", 1)[1].strip() for line in lscpu.splitlines() if line.startswith("Model name"))
-    except (OSError, subprocess.CalledProcessError, StopIteration):
+        fields = dict(line.split(":", 1) for line in lscpu.splitlines() if ":" in line)
+        name = fields["Model name"].strip()
+        if "CPU family" in fields:  # "AMD EPYC" alone does not tell Zen 3 from Zen 5
+            name += f" (CPU family {fields['CPU family'].strip()}, model {fields.get('Model', '?').strip()})"
+    except (OSError, subprocess.CalledProcessError, KeyError):
         name = platform.processor() or "unknown CPU"
     return f"{name}, torch {th.__version__}, {th.get_num_threads()} thread(s)"
 

@@ -185,20 +185,20 @@ def test_the_lagged_change_is_against_the_values_lag_updates_earlier() -> None:
     assert settings is not None and settings.lag == 200
     buffer = model.replay_buffer
     assert buffer is not None
-    check = early_stopping.ConvergenceCheck(model.critic, buffer, None, settings, 1_000)
+    check = early_stopping.ConvergenceCheck(model.critic, buffer, None, settings, 1_000)  # takes step 0's values
 
     def probe_values() -> th.Tensor:
         model.critic.set_training_mode(False)
         with th.no_grad():
             return th.stack(model.critic(check._obs, check._actions)).mean(dim=0)
 
-    values = []
-    for step in (0, 100, 200, 300):
-        values.append(probe_values())
-        check.check(step)
+    values = [probe_values()]
+    for step in (100, 200, 300):
         with th.no_grad():  # move the critics as a phase would
             for param in model.critic.parameters():
                 param.add_(0.01 * th.randn_like(param))
+        values.append(probe_values())
+        check.check(step)
     # no change before there are 200 updates behind, then each against the values two checks back
     assert [step for step, _ in check.curve] == [200, 300]
     for (_, change), now, earlier in zip(check.curve, values[2:], values[:2]):

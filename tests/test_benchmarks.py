@@ -88,14 +88,22 @@ def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Pa
     assert abs(droq["minutes_100k"] - expected) < 1e-9
 
 
-def test_end_to_end_times_crossq_through_sb3_contribs_class(tmp_path: Path) -> None:
+def test_end_to_end_times_crossq_through_sb3_contribs_class_with_and_without_phases(tmp_path: Path) -> None:
     args = ["--envs", "Pendulum-v1", "--random-steps", "20", "--online-steps", "20", "--chunks", "2"]
-    _run("benchmarks/end_to_end.py", *args, "--systems", "sac", "crossq_small", "--out", str(tmp_path))
-    rows = {r["system"]: r for r in json.loads((tmp_path / "minutes.json").read_text())["rows"]}
+    systems = ["--systems", "sac", "crossq_small", "speq_crossq", "--phase-updates", "20"]
+    stdout = _run("benchmarks/end_to_end.py", *args, *systems, "--out", str(tmp_path))
+    data = json.loads((tmp_path / "minutes.json").read_text())
+    rows = {r["system"]: r for r in data["rows"]}
     crossq = rows["crossq_small"]
     assert crossq["t_online"] > 0 and crossq["t_update"] == 0.0 and not crossq["online_compiled"]
     expected = (5_000 * crossq["t_random"] + 95_000 * crossq["t_online"]) / 60_000
     assert abs(crossq["minutes_100k"] - expected) < 1e-9
+    # the phases on CrossQ's critics: timed as SPEQ's, 10 phases of 75,000 updates per 100k env steps
+    phased = rows["speq_crossq"]
+    assert phased["t_update"] > 0 and phased["gradient_steps_per_online_step"] == 1
+    expected = (5_000 * phased["t_random"] + 95_000 * phased["t_online"] + 750_000 * phased["t_update"]) / 60_000
+    assert abs(phased["minutes_100k"] - expected - phased["compile"] / 60) < 1e-9
+    assert "| Pendulum-v1 | speq_crossq |" in stdout
 
 
 def test_convergence_study_runs_from_checkpoints_to_its_report(tmp_path: Path) -> None:

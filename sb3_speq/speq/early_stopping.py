@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.utils import obs_as_tensor
 from stable_baselines3.common.vec_env import VecNormalize
 
@@ -80,16 +80,12 @@ class EarlyStopping:
             return value
         if not isinstance(value, dict):
             raise ValueError(f"early_stopping must be None, an EarlyStopping or a dict of its fields, got {value!r}")
-        retired = [key for key in RETIRED_FIELDS if key in value]
-        if retired:
-            raise ValueError(
-                f"early_stopping: {retired} belong to the held-out rule, which is retired (docs/adaptive.md); the "
-                "convergence rule is the one left: drop them"
-            )
         names = [f.name for f in fields(cls)]
         unknown = [k for k in value if k not in names]  # in the order given: a key may be any object
         if unknown:
-            raise ValueError(f"early_stopping: unknown field(s) {unknown}; the fields are {names}")
+            retired = [k for k in unknown if k in RETIRED_FIELDS]
+            why = f" ({retired} belong to the held-out rule, which is retired: docs/adaptive.md)" if retired else ""
+            raise ValueError(f"early_stopping: unknown field(s) {unknown}{why}; the fields are {names}")
         if "patience" not in value:
             raise ValueError(f"early_stopping needs a patience, got {value!r}")
         return cls(**value)
@@ -134,7 +130,7 @@ class ConvergenceCheck:
     def __init__(
         self,
         critic: DropoutEnsembleCritic,
-        buffer: ReplayBuffer | DictReplayBuffer,
+        buffer: ReplayBuffer,
         vec_normalize: VecNormalize | None,
         settings: EarlyStopping,
         n_updates: int,
@@ -158,6 +154,7 @@ class ConvergenceCheck:
         self._last_step = 0
         self.stopped = False
         self.seconds = time.perf_counter() - start
+        self.check(0)  # the values the first change is measured against
 
     @th.no_grad()
     def check(self, step: int) -> bool:
@@ -189,14 +186,6 @@ class ConvergenceCheck:
 
     def finish(self) -> ConvergenceStats:
         """The rule's figures at the end of the phase (the critics stay as they are)."""
-        changes = [change for _, change in self.curve]
-        best = min(self.curve, key=lambda point: point[1]) if self.curve else None
-        return ConvergenceStats(
-            first=changes[0] if changes else math.nan,
-            best=best[1] if best is not None else math.nan,
-            last=changes[-1] if changes else math.nan,
-            best_step=best[0] if best is not None else None,
-            checks=len(self.curve),
-            stopped_early=self.stopped,
-            seconds=self.seconds,
-        )
+        changes = [change for _, change in self.curve] or [math.nan]
+        best_step, best = min(self.curve, key=lambda point: point[1]) if self.curve else (None, math.nan)
+        return ConvergenceStats(changes[0], best, changes[-1], best_step, len(self.curve), self.stopped, self.seconds)

@@ -133,17 +133,8 @@ class PhaseStats(Mapping[str, float]):
         """The figures by logged name (``speq/phase_<name>``), the convergence rule's as ``val_*`` and ``stopped_early``."""
         figures = {key: float(value) for key, value in asdict(self).items() if key != "convergence"}
         figures["updates_per_second"] = self.updates / self.seconds if self.seconds > 0 else 0.0
-        if self.convergence is not None:
-            c = self.convergence
-            figures.update(
-                val_first=c.first,
-                val_best=c.best,
-                val_last=c.last,
-                val_best_step=math.nan if c.best_step is None else float(c.best_step),
-                val_checks=float(c.checks),
-                stopped_early=float(c.stopped_early),
-                val_seconds=c.seconds,
-            )
+        for key, value in asdict(self.convergence).items() if self.convergence is not None else ():
+            figures[key if key == "stopped_early" else f"val_{key}"] = math.nan if value is None else float(value)
         return figures
 
     def __getitem__(self, key: str) -> float:
@@ -232,11 +223,8 @@ class FastStabilization:
     """
 
     def __init__(self, model: PhaseModel, settings: PhaseSettings, compile: bool = False):
-        buffer = model.replay_buffer
-        reason = fast_path_unsupported(model.policy, buffer, settings)
-        if reason is not None:
-            raise ValueError(f"the fast stabilization path does not support {reason}")
-        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)
+        buffer = model.replay_buffer  # one that fast_path_unsupported() accepts
+        assert buffer is not None
         self.loss = RowCriticLoss(model.policy, settings.n_target_critics, compile)
         self.optimizer = model.policy.critic.optimizer
         self.device = model.policy.device
@@ -247,14 +235,9 @@ class FastStabilization:
         self.upper_bound = buffer.size()
         self.table, self.widths = self._freeze(model.policy, buffer, model._vec_normalize_env, settings.gamma)
 
-    @property
-    def compiled(self) -> bool:
-        """Whether the loss runs compiled (False after a failed compilation)."""
-        return self.loss.compiled
-
     @th.no_grad()
     def _freeze(
-        self, policy: SPEQPolicy, buffer: ReplayBuffer | DictReplayBuffer, vec_normalize: VecNormalize | None, gamma: float
+        self, policy: SPEQPolicy, buffer: ReplayBuffer, vec_normalize: VecNormalize | None, gamma: float
     ) -> tuple[th.Tensor, tuple[int, ...]]:
         pos = np.repeat(np.arange(self.upper_bound), self.n_envs)
         env = np.tile(np.arange(self.n_envs), self.upper_bound)
@@ -340,22 +323,19 @@ class Phase:
                 fast.optimizer.zero_grad(set_to_none=True)
             if pbar is not None:
                 pbar.close()
-        compiled = fast is not None and fast.compiled  # compilation can fail and fall back
+        compiled = fast is not None and fast.loss.compiled  # compilation can fail and fall back
         convergence = check.finish() if check is not None else None
         return self._stats(done, time.perf_counter() - start, compiled, bias_before, convergence)
 
     def _convergence_check(self) -> ConvergenceCheck | None:
         """The convergence rule's check of this phase, its first values taken (``None``: no rule)."""
-        rule = self.settings.early_stopping
+        rule, model = self.settings.early_stopping, self.model
         if rule is None:
             return None
-        buffer = self.model.replay_buffer
-        assert isinstance(buffer, ReplayBuffer | DictReplayBuffer)  # checked with the model's arguments
-        check = ConvergenceCheck(
-            self.model.policy.critic, buffer, self.model._vec_normalize_env, rule, self.settings.n_updates
+        assert model.replay_buffer is not None
+        return ConvergenceCheck(
+            model.policy.critic, model.replay_buffer, model._vec_normalize_env, rule, self.settings.n_updates
         )
-        check.check(0)
-        return check
 
     def _progress_bar(self) -> Any:
         """A progress bar over the phase's updates, if asked for."""
