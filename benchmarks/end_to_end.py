@@ -23,7 +23,9 @@ N = 75,000, so P(100k) = 10 and P(300k) = 30 phases) are then
     minutes(T) = (5,000 t_random + (T - 5,000) t_online + P(T) N t_update) / 60,000 + compile / 60
 
 (``compile`` once per process: SPEQ's phases, DroQ's online loss). Evaluations are not counted, for any
-system.
+system. ``--out`` gets ``minutes.json`` (every figure, the arguments and the machine), ``minutes.md`` (the
+per-step times) and ``summary.md`` (the minutes per env and system, their means and SPEQ's mean against each
+system's, the table the results pages include); ``--tables-from minutes.json`` writes the two tables again.
 """
 
 from __future__ import annotations
@@ -143,7 +145,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default="benchmarks/results/minutes")
+    parser.add_argument("--tables-from", type=Path, help="a minutes.json: write its tables into --out again, timing nothing")
     args = parser.parse_args()
+    if args.tables_from is not None:
+        write_tables(json.loads(args.tables_from.read_text()), Path(args.out))
+        return
     for flag, least in (("random_steps", 2), ("online_steps", 2), ("phase_updates", 1), ("chunks", 1), ("threads", 1)):
         if getattr(args, flag) < least:
             parser.error(f"--{flag.replace('_', '-')} must be at least {least}, got {getattr(args, flag)}")
@@ -155,8 +161,17 @@ def main() -> None:
         for system in args.systems:
             rows.append(time_system(system, env_id, args))
             print(json.dumps(rows[-1]), flush=True)
+    write_tables({"args": vars(args), "machine": machine(), "rows": rows}, Path(args.out))
+
+
+def write_tables(data: dict[str, Any], out: Path) -> None:
+    """
+    ``minutes.json`` (``data``: the arguments, the machine and one row per system and env), ``minutes.md`` (the
+    per-step times, printed) and ``summary.md`` (minutes per env and system, their means, SPEQ's against each).
+    """
+    args, rows = argparse.Namespace(**data["args"]), data["rows"]
     lines = [
-        f"Measured on {machine()}; horizon {args.random_steps:,} random + {args.online_steps:,} online steps, "
+        f"Measured on {data['machine']}; horizon {args.random_steps:,} random + {args.online_steps:,} online steps, "
         f"SPEQ's phases {args.phase_updates:,} updates; minutes scaled to the paper's schedule "
         f"({RANDOM_STEPS:,} random steps, F = {FREQ:,}, N = {N_UPDATES:,}), evaluations not counted.",
         "",
@@ -172,10 +187,27 @@ def main() -> None:
             f"{r['compile']:.1f} | {r['minutes_100k']:.1f} | {r['minutes_300k']:.1f} | {ratio} |"
         )
     print("\n".join(lines))
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "minutes.md").write_text("\n".join(lines) + "\n")
-    (out / "minutes.json").write_text(json.dumps({"args": vars(args), "machine": machine(), "rows": rows}, indent=1))
+    (out / "summary.md").write_text(summary(rows))
+    (out / "minutes.json").write_text(json.dumps(data, indent=1))
+
+
+def summary(rows: list[dict[str, Any]]) -> str:
+    """Minutes per 100k env steps (per 300k in brackets): a row per env, their mean, and SPEQ's mean against each."""
+    systems = list(dict.fromkeys(r["system"] for r in rows))
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    cell = {(r["env"], r["system"]): (r["minutes_100k"], r["minutes_300k"]) for r in rows}
+    lines = ["| env | " + " | ".join(f"`{s}`" for s in systems) + " |", "|---|" + "---|" * len(systems)]
+    for env in envs:
+        values = [cell.get((env, s)) for s in systems]
+        lines.append(f"| {env} | " + " | ".join(f"{v[0]:,.0f} ({v[1]:,.0f})" if v else "-" for v in values) + " |")
+    means = {s: [float(np.mean([cell[e, s][k] for e in envs if (e, s) in cell])) for k in (0, 1)] for s in systems}
+    lines.append("| mean | " + " | ".join(f"{means[s][0]:,.0f} ({means[s][1]:,.0f})" for s in systems) + " |")
+    if "speq" in means:
+        ratios = [f"{means['speq'][0] / means[s][0]:.2f}" for s in systems]
+        lines.append("| SPEQ's mean / this mean | " + " | ".join(ratios) + " |")
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

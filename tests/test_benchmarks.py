@@ -86,6 +86,14 @@ def test_end_to_end_times_every_system_and_scales_it_by_its_formula(tmp_path: Pa
     assert droq["online_compiled"] and not speq["online_compiled"] and droq["compile"] > 0
     expected = (5_000 * droq["t_random"] + 95_000 * droq["t_online"]) / 60_000 + droq["compile"] / 60
     assert abs(droq["minutes_100k"] - expected) < 1e-9
+    # the summary: a row per env, the mean, SPEQ's mean against each; --tables-from writes the same files again
+    summary = (tmp_path / "summary.md").read_text().splitlines()
+    assert summary[0] == "| env | `sac` | `speq_no_phases` | `speq` | `droq` |"
+    assert summary[-1].startswith("| SPEQ's mean / this mean |") and summary[-1].split(" | ")[3] == "1.00"
+    assert f"{speq['minutes_100k']:,.0f} ({speq['minutes_300k']:,.0f})" in summary[2]
+    _run("benchmarks/end_to_end.py", "--tables-from", str(tmp_path / "minutes.json"), "--out", str(tmp_path / "again"))
+    for name in ("minutes.md", "summary.md", "minutes.json"):
+        assert (tmp_path / "again" / name).read_text() == (tmp_path / name).read_text(), name
 
 
 def test_end_to_end_times_crossq_through_sb3_contribs_class_with_and_without_phases(tmp_path: Path) -> None:

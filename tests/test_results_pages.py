@@ -1,4 +1,7 @@
-"""The results pages include the tables that ``reproduce.py report`` writes, and those tables are what it writes now."""
+"""
+The results pages include the tables that ``reproduce.py report`` (and, for the minutes, ``end_to_end.py``) writes,
+and those tables are what it writes now.
+"""
 
 from __future__ import annotations
 
@@ -30,8 +33,17 @@ def included() -> set[Path]:
     return {ROOT / name for page in pages for name in re.findall(r'^--8<-- "([^"]+)"', page.read_text(), flags=re.M)}
 
 
+#: the minutes measured alike: the tables ``end_to_end.py`` writes beside its ``minutes.json``
+MINUTES_DIR = ROOT / "benchmarks" / "results" / "minutes_100k"
+MINUTES_TABLES = {MINUTES_DIR / "summary.md", MINUTES_DIR / "minutes.md"}
+
+
+def report_tables() -> set[Path]:
+    return included() - MINUTES_TABLES
+
+
 def test_every_included_table_is_a_report_table() -> None:
-    files = included()
+    files = report_tables()
     assert len(files) >= 6
     for path in files:
         assert path.is_file(), path
@@ -39,7 +51,16 @@ def test_every_included_table_is_a_report_table() -> None:
         assert folder in REPORTS and path.parent.name == "tables", path
 
 
-@pytest.mark.parametrize("folder", sorted({p.relative_to(ROOT / "benchmarks" / "results").parts[0] for p in included()}))
+def test_the_included_minutes_are_what_end_to_end_writes_from_its_measurement(tmp_path: Path) -> None:
+    assert MINUTES_TABLES <= included()
+    source = MINUTES_DIR / "minutes.json"
+    command = [sys.executable, "benchmarks/end_to_end.py", "--tables-from", str(source), "--out", str(tmp_path)]
+    subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, check=True)
+    for path in MINUTES_TABLES:
+        assert (tmp_path / path.name).read_text() == path.read_text(), path.name
+
+
+@pytest.mark.parametrize("folder", sorted({p.relative_to(ROOT / "benchmarks" / "results").parts[0] for p in report_tables()}))
 def test_included_tables_match_a_fresh_report(folder: str, tmp_path: Path) -> None:
     committed = ROOT / "benchmarks" / "results" / folder
     fresh = tmp_path / folder

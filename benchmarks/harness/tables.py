@@ -64,18 +64,29 @@ def claim_table(final: dict[tuple[str, str, int], dict], minutes_path: Path | No
         )
     both = [e for e in envs if ("speq", e) in runs and ("droq", e) in runs]
     if both:
-
-        def per_env(system: str, key: str) -> float:
-            return float(np.mean([np.mean([v[key] for v in runs[(system, e)]]) for e in both]))
-
-        ratios = {key: per_env("speq", key) / per_env("droq", key) for key in ("gradient_steps", "minutes", "mean_return")}
         lines += ["", f"SPEQ / DroQ over {', '.join(both)} (means of the per-env means):", ""]
         lines += ["| | gradient steps | minutes | score |", "|---|---|---|---|"]
         lines.append(
             f"| the paper (Table 1, 300k, 4 envs) | {PAPER_RATIOS[0]:.2f} | {PAPER_RATIOS[1]:.2f} | {PAPER_RATIOS[2]:.2f} |"
         )
-        lines.append(f"| measured | {ratios['gradient_steps']:.2f} | {ratios['minutes']:.2f} | {ratios['mean_return']:.2f} |")
+        # the same ratios where both systems have several seeds, and per env: how much each env weighs in
+        seeded = [e for e in both if min(len(runs[("speq", e)]), len(runs[("droq", e)])) > 1]
+        subsets = [("measured", both)]
+        if seeded and seeded != both:
+            subsets.append((f"measured, where both have several seeds ({', '.join(seeded)})", seeded))
+        subsets += [(f"measured, {e} alone", [e]) for e in both] if len(both) > 1 else []
+        for label, subset in subsets:
+            lines.append(f"| {label} | " + " | ".join(f"{r:.2f}" for r in speq_over_droq(runs, subset)) + " |")
     return lines + differences_table(final, both)
+
+
+def speq_over_droq(runs: dict[tuple[str, str], list[dict]], envs: list[str]) -> list[float]:
+    """SPEQ's gradient steps, minutes and score over DroQ's on ``envs``: ratios of the means of the per-env means."""
+
+    def per_env(system: str, key: str) -> float:
+        return float(np.mean([np.mean([v[key] for v in runs[(system, e)]]) for e in envs]))
+
+    return [per_env("speq", key) / per_env("droq", key) for key in ("gradient_steps", "minutes", "mean_return")]
 
 
 def differences_table(final: dict[tuple[str, str, int], dict], both: list[str]) -> list[str]:

@@ -75,13 +75,7 @@ class SPEQCrossQ(OfflineStabilization, CrossQ):
         learning_starts: int = LEARNING_STARTS,
         **kwargs: Any,
     ):
-        self.stabilization_freq = stabilization_freq
-        self.stabilization_steps = stabilization_steps
-        self.stabilization_updates = "critic"
-        self.n_stabilization_phases = 0  # the accounting: Table 1 counts each network update once
-        self.critic_updates_online = 0
-        self.critic_updates_stabilization = 0
-        self.actor_updates = 0
+        self._init_stabilization(stabilization_freq, stabilization_steps, "critic")
         super().__init__(policy, env, learning_starts=learning_starts, **kwargs)
 
     def _check_phases(self) -> None:

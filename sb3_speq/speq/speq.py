@@ -143,11 +143,9 @@ class SPEQ(OfflineStabilization, SAC):
         env = maybe_make_env(env, verbose)
         if env is not None and not isinstance(env.action_space, spaces.Box):
             raise ValueError(f"env: SPEQ needs a continuous (Box) action space, got {env.action_space!r}")
-        self.stabilization_freq = stabilization_freq
-        self.stabilization_steps = stabilization_steps
+        self._init_stabilization(stabilization_freq, stabilization_steps, stabilization_updates)
         self.stabilization_impl = stabilization_impl
         self.stabilization_compile = stabilization_compile
-        self.stabilization_updates = stabilization_updates
         self.online_compile = online_compile
         self.policy_delay = policy_delay
         self.sample_reuse = sample_reuse
@@ -155,10 +153,6 @@ class SPEQ(OfflineStabilization, SAC):
         self.n_target_critics = n_target_critics
         self.exploration = exploration
         self.early_stopping = early_stopping  # type: ignore[assignment]  # parsed and checked in _setup_model
-        self.n_stabilization_phases = 0  # the accounting: Table 1 counts each network update once
-        self.critic_updates_online = 0
-        self.critic_updates_stabilization = 0
-        self.actor_updates = 0
         super().__init__(
             policy,
             env,

@@ -36,27 +36,29 @@ COUNTERS = (
 class OfflineStabilization(OffPolicyAlgorithm):
     """
     A phase of ``stabilization_steps`` (N) updates every ``stabilization_freq`` (F) env steps, for the off-policy
-    algorithm listed after this class in a subclass's bases. That algorithm sets the settings and the counters
+    algorithm listed after this class in a subclass's bases. That algorithm calls :meth:`_init_stabilization`
     before SB3's constructor and provides :meth:`phase_settings` and what a
     :class:`~sb3_speq.speq.phase.PhaseModel` reads.
     """
 
     policy: Any
-    stabilization_freq: int
-    stabilization_steps: int
-    stabilization_updates: str
-    n_stabilization_phases: int
-    critic_updates_online: int
-    critic_updates_stabilization: int
-    actor_updates: int
     #: when the phases run; saved with the model
     phase_schedule: schedule.PhaseSchedule
     #: the StabilizationCallbacks of the current learn(), told about each phase
     _phase_listeners: list[StabilizationCallback]
-    _phase_progress_bar: bool
     _warned_fallback: bool
     log_ent_coef: th.Tensor | None
     ent_coef_tensor: th.Tensor
+
+    def _init_stabilization(self, freq: int, n_updates: int, updates: str) -> None:
+        """F, N and what a phase updates, and Table 1's counters at zero: before SB3's constructor, which may learn."""
+        self.stabilization_freq = freq
+        self.stabilization_steps = n_updates
+        self.stabilization_updates = updates
+        self.n_stabilization_phases = 0
+        self.critic_updates_online = 0
+        self.critic_updates_stabilization = 0
+        self.actor_updates = 0
 
     def current_ent_coef(self) -> th.Tensor:
         """The entropy coefficient alpha as a detached tensor (frozen during phases)."""
