@@ -37,11 +37,24 @@ def load_any(path: Path) -> BaseAlgorithm:
     raise SystemExit(f"{path}: not a model of {', '.join(e.__name__ for e in ENGINES.values())} ({'; '.join(errors)})")
 
 
+def render_env(env_id: str, camera: str, env_kwargs: dict) -> gym.Env:
+    """
+    The env rendering to arrays through its camera ``camera`` where its model has one (MuJoCo's "track"
+    follows the body), else through Gymnasium's default view, which stays where the episode starts.
+    """
+    probe = gym.make(env_id, **env_kwargs)
+    model = getattr(probe.unwrapped, "model", None)
+    names = [model.camera(i).name for i in range(model.ncam)] if model is not None else []
+    probe.close()
+    kwargs = {"camera_name": camera} if camera in names else {}
+    return gym.make(env_id, render_mode="rgb_array", **kwargs, **env_kwargs)
+
+
 def episode_frames(
-    model: BaseAlgorithm, env_id: str, seed: int, every: int, width: int, max_steps: int, env_kwargs: dict
+    model: BaseAlgorithm, env_id: str, seed: int, every: int, width: int, max_steps: int, env_kwargs: dict, camera: str
 ) -> tuple[list[Image.Image], float, int]:
     """The frames of one deterministic episode (every ``every`` steps), its return and its length."""
-    env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
+    env = render_env(env_id, camera, env_kwargs)
     obs, _ = env.reset(seed=seed)
     frames: list[Image.Image] = []
     total, steps, done = 0.0, 0, False
@@ -79,6 +92,9 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=320, help="frame width in pixels")
     parser.add_argument("--max-steps", type=int, default=1_000)
     parser.add_argument("--fps", type=int, default=25)
+    parser.add_argument(
+        "--camera", default="track", help="the env's camera to film through, where it has one (track: follows the body)"
+    )
     parser.add_argument("--title", default=None, help="the label's first words (default: the model's file name)")
     parser.add_argument(
         "--env-set",
@@ -95,7 +111,8 @@ def main() -> None:
         parser.error(f"model: no file {args.model}")
     env_kwargs = parse_overrides(args.env_set, "--env-set")  # as reproduce.py run reads them
     model = load_any(args.model)
-    frames, total, steps = episode_frames(model, args.env, args.seed, args.every, args.width, args.max_steps, env_kwargs)
+    episode = (args.seed, args.every, args.width, args.max_steps, env_kwargs, args.camera)
+    frames, total, steps = episode_frames(model, args.env, *episode)
     title = args.title or args.model.stem
     text = (
         f"{title}\nreturn {total:,.0f} in {steps} steps (episode seed {args.seed})\ntrained {model.num_timesteps:,} env steps"

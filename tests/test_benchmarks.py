@@ -199,3 +199,19 @@ def test_render_agent_writes_a_labelled_gif_of_the_episode_it_scores(tmp_path: P
     assert f"return {total:,.0f} in 40 steps (episode seed 3); trained 100 env steps; 20 frames" in stdout, stdout
     gif = Image.open(out)
     assert gif.n_frames == 20 and out.stat().st_size < 2_000_000
+
+
+def test_render_agent_films_through_the_env_s_tracking_camera_where_it_has_one() -> None:
+    # Gymnasium's default view of Hopper-v5 stays where the episode starts, and the hopper leaves it
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        from render_agent import render_env
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    hopper = render_env("Hopper-v5", "track", {})
+    track = hopper.unwrapped.model.camera("track").id  # type: ignore[attr-defined]
+    assert hopper.unwrapped.mujoco_renderer.camera_id == track  # type: ignore[attr-defined]
+    plain = render_env("Hopper-v5", "no_such_camera", {})
+    assert plain.unwrapped.mujoco_renderer.camera_id in (None, -1)  # type: ignore[attr-defined]
+    pendulum = render_env("Pendulum-v1", "track", {})  # no MuJoCo model: its own view
+    assert pendulum.render_mode == "rgb_array"
