@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import os
 from pathlib import Path
+from typing import Any
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -46,7 +47,7 @@ def render_env(env_id: str, camera: str, env_kwargs: dict) -> gym.Env:
     model = getattr(probe.unwrapped, "model", None)
     names = [model.camera(i).name for i in range(model.ncam)] if model is not None else []
     probe.close()
-    kwargs = {"camera_name": camera} if camera in names else {}
+    kwargs: dict[str, Any] = {"camera_name": camera} if camera in names else {}
     return gym.make(env_id, render_mode="rgb_array", **kwargs, **env_kwargs)
 
 

@@ -52,7 +52,7 @@ def test_every_included_table_is_a_report_table() -> None:
 
 
 def test_the_included_minutes_are_what_end_to_end_writes_from_its_measurement(tmp_path: Path) -> None:
-    assert MINUTES_TABLES <= included()
+    assert included() >= MINUTES_TABLES
     source = MINUTES_DIR / "minutes.json"
     command = [sys.executable, "benchmarks/end_to_end.py", "--tables-from", str(source), "--out", str(tmp_path)]
     subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=300, check=True)
