@@ -4,9 +4,10 @@ One deterministic episode of a saved model as an animated GIF, labelled with its
     # a run's final model, saved by `reproduce.py run --save-model DIR`
     python benchmarks/render_agent.py DIR/speq__Hopper-v5__0.zip --env Hopper-v5 --out docs/img/speq_hopper.gif
 
-MuJoCo renders without a display through EGL (``MUJOCO_GL=egl``, set here unless already set). Frames are
-taken every ``--every`` env steps and shrunk to ``--width`` pixels, so that a 1,000-step episode stays under
-about 2 MB.
+MuJoCo renders without a display through EGL (``MUJOCO_GL=egl``, set here unless already set), through the
+env's tracking camera where it has one. Frames are taken every ``--every`` env steps and shrunk to ``--width``
+pixels, so that a 1,000-step Hopper-v5 episode stays under 2 MB (1.86 MB at the defaults), and play at the
+env's own speed unless ``--fps`` is given.
 """
 
 from __future__ import annotations
@@ -53,9 +54,10 @@ def render_env(env_id: str, camera: str, env_kwargs: dict) -> gym.Env:
 
 def episode_frames(
     model: BaseAlgorithm, env_id: str, seed: int, every: int, width: int, max_steps: int, env_kwargs: dict, camera: str
-) -> tuple[list[Image.Image], float, int]:
-    """The frames of one deterministic episode (every ``every`` steps), its return and its length."""
+) -> tuple[list[Image.Image], float, int, float]:
+    """The frames of one deterministic episode (every ``every`` steps), its return, its length and the env's step (s)."""
     env = render_env(env_id, camera, env_kwargs)
+    dt = float(getattr(env.unwrapped, "dt", 0.04))
     obs, _ = env.reset(seed=seed)
     frames: list[Image.Image] = []
     total, steps, done = 0.0, 0, False
@@ -67,7 +69,7 @@ def episode_frames(
         obs, reward, terminated, truncated, _ = env.step(action)
         total, steps, done = total + float(reward), steps + 1, terminated or truncated
     env.close()
-    return frames, total, steps
+    return frames, total, steps, dt
 
 
 def label(frames: list[Image.Image], text: str) -> list[Image.Image]:
@@ -89,10 +91,10 @@ def main() -> None:
     parser.add_argument("--env", required=True, help="the env id it was trained on")
     parser.add_argument("--out", type=Path, required=True, help="the GIF to write")
     parser.add_argument("--seed", type=int, default=0, help="the episode's reset seed")
-    parser.add_argument("--every", type=int, default=4, help="keep one frame every this many env steps")
-    parser.add_argument("--width", type=int, default=320, help="frame width in pixels")
+    parser.add_argument("--every", type=int, default=8, help="keep one frame every this many env steps")
+    parser.add_argument("--width", type=int, default=224, help="frame width in pixels")
     parser.add_argument("--max-steps", type=int, default=1_000)
-    parser.add_argument("--fps", type=int, default=25)
+    parser.add_argument("--fps", type=int, default=None, help="frames per second (default: the env's own speed)")
     parser.add_argument(
         "--camera", default="track", help="the env's camera to film through, where it has one (track: follows the body)"
     )
@@ -106,21 +108,22 @@ def main() -> None:
     )
     args = parser.parse_args()
     for flag in ("every", "width", "max_steps", "fps"):
-        if getattr(args, flag) < 1:
+        if getattr(args, flag) is not None and getattr(args, flag) < 1:
             parser.error(f"--{flag.replace('_', '-')} must be at least 1, got {getattr(args, flag)}")
     if not args.model.is_file():
         parser.error(f"model: no file {args.model}")
     env_kwargs = parse_overrides(args.env_set, "--env-set")  # as reproduce.py run reads them
     model = load_any(args.model)
     episode = (args.seed, args.every, args.width, args.max_steps, env_kwargs, args.camera)
-    frames, total, steps = episode_frames(model, args.env, *episode)
+    frames, total, steps, dt = episode_frames(model, args.env, *episode)
     title = args.title or args.model.stem
     text = (
         f"{title}\nreturn {total:,.0f} in {steps} steps (episode seed {args.seed})\ntrained {model.num_timesteps:,} env steps"
     )
     frames = label(frames, text)
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    frames[0].save(args.out, save_all=True, append_images=frames[1:], duration=round(1000 / args.fps), loop=0, optimize=True)
+    frame_ms = round(1000 / args.fps) if args.fps is not None else max(round(1000 * dt * args.every), 20)
+    frames[0].save(args.out, save_all=True, append_images=frames[1:], duration=frame_ms, loop=0, optimize=True)
     size = args.out.stat().st_size
     print(f"{text.replace(chr(10), '; ')}; {len(frames)} frames, {size / 1e6:.2f} MB -> {args.out}")
 
