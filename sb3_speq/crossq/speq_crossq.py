@@ -10,7 +10,6 @@ from sb3_contrib.crossq.policies import CrossQPolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
 from torch.nn import functional as F
 
-from sb3_speq.common.checks import check_number
 from sb3_speq.speq.phase import PhaseSettings
 from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS
 from sb3_speq.speq.stabilization import OfflineStabilization
@@ -77,19 +76,6 @@ class SPEQCrossQ(OfflineStabilization, CrossQ):
     ):
         self._init_stabilization(stabilization_freq, stabilization_steps, "critic")
         super().__init__(policy, env, learning_starts=learning_starts, **kwargs)
-
-    def _check_phases(self) -> None:
-        for name in ("stabilization_freq", "stabilization_steps"):
-            check_number(name, getattr(self, name), 0, integer=True)
-
-    def _setup_model(self) -> None:
-        self._check_phases()
-        super()._setup_model()
-
-    def learn(self: SelfSPEQCrossQ, total_timesteps: int, *args: Any, **kwargs: Any) -> SelfSPEQCrossQ:
-        # F and N set as attributes since the constructor are checked as it checks them, before any step
-        self._check_phases()
-        return super().learn(total_timesteps, *args, **kwargs)
 
     def phase_settings(self, n_updates: int) -> PhaseSettings:
         """A phase's settings: CrossQ's batch size and discount, the plain update, no target network to update."""

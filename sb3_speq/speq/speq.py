@@ -13,7 +13,7 @@ from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.noise import ActionNoise
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, ReplayBufferSamples, Schedule, TrainFreq
+from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule, TrainFreq
 from stable_baselines3.common.utils import polyak_update
 
 from sb3_speq.common.checks import init_arguments
@@ -186,10 +186,15 @@ class SPEQ(OfflineStabilization, SAC):
         if _init_setup_model:
             self._setup_model()
 
-    def _check_settings(self) -> None:
-        """The constructor's checks of every setting (``early_stopping`` parsed), also run by each ``learn()``."""
+    def _read_settings(self) -> None:
+        """
+        Every setting checked as the constructor checks it (``early_stopping`` parsed), before the model is built
+        and at each ``learn()``; there, the online critic loss chosen again for them.
+        """
         self.early_stopping = EarlyStopping.parse(self.early_stopping)
         check_settings(vars(self), SPEQPolicy)
+        if getattr(self, "policy", None) is not None:
+            self._choose_online_loss()
 
     def phase_settings(self, n_updates: int) -> PhaseSettings:
         """The settings a phase of ``n_updates`` updates reads, as they stand now."""
@@ -307,21 +312,6 @@ class SPEQ(OfflineStabilization, SAC):
         actor_loss.backward(inputs=self._actor_params)
         self.actor.optimizer.step()
 
-    def learn(
-        self: SelfSPEQ,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 4,
-        tb_log_name: str = "SPEQ",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfSPEQ:
-        # F, learning_starts, N or any setting set as an attribute since the constructor: checked as it checks them,
-        # before any step
-        self._check_settings()
-        self._choose_online_loss()
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
-
     def _sample_action(
         self, learning_starts: int, action_noise: ActionNoise | None = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -336,8 +326,8 @@ class SPEQ(OfflineStabilization, SAC):
         return self.policy.unscale_action(scaled_action), scaled_action
 
     def _setup_model(self) -> None:
-        # here rather than in __init__: SPEQ.load() sets the saved attributes and its overrides before this
-        self._check_settings()
+        # the settings are read and checked first (OfflineStabilization._setup_model); SPEQ.load() sets the saved
+        # attributes and its overrides before this
         super()._setup_model()
         self._actor_params = [p for group in self.actor.optimizer.param_groups for p in group["params"]]
         self._row_loss = None

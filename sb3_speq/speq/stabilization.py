@@ -70,6 +70,14 @@ class OfflineStabilization(OffPolicyAlgorithm):
         """The settings a phase of ``n_updates`` updates reads, as they stand now."""
         raise NotImplementedError
 
+    def _read_settings(self) -> None:
+        """
+        Check the settings as the constructor checks them, before SB3 builds the model and at each ``learn()``,
+        which reads them again (an attribute set since is checked before any step): here F and N.
+        """
+        for name in ("stabilization_freq", "stabilization_steps"):
+            check_number(name, getattr(self, name), 0, integer=True)
+
     @property
     def critic_updates(self) -> int:
         """Critic mini-batch updates so far, online and in phases (each updates every critic)."""
@@ -176,10 +184,11 @@ class OfflineStabilization(OffPolicyAlgorithm):
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int = 4,
-        tb_log_name: str = "run",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfStabilized:
+        self._read_settings()
         # F, learning_starts and N count from now, as set; a new run counts from step 0 (as SB3 is about to), and
         # a phase owed when the last run stopped (a checkpoint at a boundary, RL Zoo's -i) runs first
         if self.env is not None:
@@ -188,7 +197,8 @@ class OfflineStabilization(OffPolicyAlgorithm):
         if reset_num_timesteps:
             self.phase_schedule.restart(self.num_timesteps)
             self.num_timesteps = 0
-        return super().learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+        name = tb_log_name or type(self).__name__
+        return super().learn(total_timesteps, callback, log_interval, name, reset_num_timesteps, progress_bar)
 
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         super().set_env(env, force_reset)
@@ -197,6 +207,7 @@ class OfflineStabilization(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         # here rather than in __init__: load() sets the saved attributes and its overrides before this
+        self._read_settings()
         settings = self._schedule_settings()
         if getattr(self, "phase_schedule", None) is None:  # a schedule made now owes nothing for past steps
             self.phase_schedule = schedule.PhaseSchedule(*settings, ran=schedule.phases_due(self.num_timesteps, *settings))
