@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 MINUTES = ["--minutes", "benchmarks/results/minutes_100k/minutes.json"]
 #: each results folder's report command, as its page gives it
 REPORTS = {
-    "four_envs_100k": MINUTES,
+    "four_envs_100k": [*MINUTES, "--anchors", "benchmarks/anchors/simbav2_archive_v4_300k.csv"],
     "hopper_100k": MINUTES,
     "walker2d_100k": MINUTES,
     "ant_diagnosis_100k": MINUTES,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -157,10 +158,11 @@ def overview(rows: list[dict], out: Path, plt, minutes_label: str, anchors: list
         print(f"wrote {figures / name}")
 
 
-def summary_figure(rows: list[dict], path: Path, plt: Any, minutes_label: str) -> None:
+def summary_figure(rows: list[dict], path: Path, plt: Any, minutes_label: str, anchors: list[dict] | None = None) -> None:
     """
     The results page's one figure: per env (columns), score against env steps (top) and against minutes (bottom)
-    for every system, the mean over seeds with a +-1 sample std band.
+    for every system, the mean over seeds with a +-1 sample std band (with ``anchors``, the archive's curves on
+    the env-steps row, dashed).
     """
     envs = sorted({r["env"] for r in rows})
     systems = sorted({r["system"] for r in rows}, key=system_rank)
@@ -179,26 +181,41 @@ def summary_figure(rows: list[dict], path: Path, plt: Any, minutes_label: str) -
                 continue
             n = min(len(run) for run in runs)
             y = np.array([[r["mean_return"] for r in run[:n]] for run in runs])
-            label = f"{system}, seed{'s' if len(seeds) > 1 else ''} {', '.join(map(str, seeds))}"
             for row, x_key in enumerate(("env_steps", "minutes")):
                 ax = axes[row][col]
                 x = np.mean([[r[x_key] for r in run[:n]] for run in runs], axis=0)
-                ax.plot(x, y.mean(0), color=f"C{i}", label=label if row == 0 else None)
+                ax.plot(x, y.mean(0), color=f"C{i}", label=system if row == 0 else None)
                 if len(runs) > 1:
                     std = y.std(0, ddof=1)
                     ax.fill_between(x, y.mean(0) - std, y.mean(0) + std, color=f"C{i}", alpha=0.15)
-        axes[0][col].set_title(env)
+        if anchors is not None:
+            draw_bands(axes[0][col], anchors, env, max(r["env_steps"] for r in rows if r["env"] == env))
+        axes[0][col].set_title(f"{env}\n{seeds_line(rows, env)}", fontsize=9)
         axes[0][col].set_xlabel(AXIS_LABELS["env_steps"])
         axes[1][col].set_xlabel(minutes_label)
         for row in (0, 1):
             axes[row][col].set_ylabel(AXIS_LABELS["mean_return"])
             axes[row][col].grid(alpha=0.3)
-        axes[0][col].legend(fontsize=7)
+    # one legend for every panel: a system keeps its colour, and the archive's curves are named once
+    legend: dict[str, Any] = {}
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            legend.setdefault(re.sub(r", \w+-v4,", ", Gym v4,", label), handle)
     fig.suptitle("score against env steps (top) and minutes (bottom); line: mean over seeds, band: +-1 sample std")
-    fig.tight_layout()
+    fig.legend(list(legend.values()), list(legend), loc="lower center", ncol=4, fontsize=8)
+    fig.tight_layout(rect=(0, 0.04 + 0.025 * ((len(legend) - 1) // 4), 1, 1))
     fig.savefig(path, dpi=100)
     plt.close(fig)
     print(f"wrote {path}")
+
+
+def seeds_line(rows: list[dict], env: str) -> str:
+    """The seeds of each system on ``env``, in one line (systems with the same seeds named together)."""
+    by_seeds: dict[str, list[str]] = {}
+    for system in sorted({r["system"] for r in rows if r["env"] == env}, key=system_rank):
+        seeds = sorted({r["seed"] for r in rows if (r["system"], r["env"]) == (system, env)})
+        by_seeds.setdefault(", ".join(map(str, seeds)), []).append(system)
+    return "; ".join(f"{' '.join(systems)}: seed{'s' if ',' in seeds else ''} {seeds}" for seeds, systems in by_seeds.items())
 
 
 def log_x(ax: Any) -> None:

@@ -92,7 +92,7 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
 
     minutes_axis = AXIS_LABELS["minutes"] if timing else "wall minutes (shared cores)"
     overview(rows, out, plt, minutes_label=minutes_axis, anchors=anchors)
-    summary_figure(main_rows, figures / "summary.png", plt, minutes_axis)
+    summary_figure(main_rows, figures / "summary.png", plt, minutes_axis, anchors=anchors)
     # the paper's systems, then variants of them (<system>+<tag>); ablations and sweeps have their own figures
     main_systems = [s for s in systems if s.split("+")[0] in ORDER]
     figure_sets = [
