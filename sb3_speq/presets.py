@@ -40,6 +40,8 @@ PHASED = ("speq", "speq_crossq")
 _REDQ = {"n_critics": 10, "dropout_rate": 0.0, "layer_norm": False}
 _PLAIN = {"dropout_rate": 0.0, "layer_norm": False}
 _NO_PHASES = {"stabilization_freq": 0}
+#: CrossQ with critics at SAC's width, with and without the phases
+_CROSSQ_SMALL = {"net_arch": {"pi": [256, 256], "qf": [256, 256]}}
 
 
 @dataclass(frozen=True)
@@ -115,14 +117,14 @@ PRESETS: dict[str, Preset] = {
             "crossq_small",
             "CrossQ with critics [256, 256], at SAC's width",
             "crossq",
-            policy_kwargs={"net_arch": {"pi": [256, 256], "qf": [256, 256]}},
+            policy_kwargs=_CROSSQ_SMALL,
             env_target_entropy=False,
         ),
         Preset(
             "speq_crossq",
             "CrossQ with critics [256, 256] and SPEQ's phases: N critic updates every F env steps, CrossQ's loss",
             "speq_crossq",
-            policy_kwargs={"net_arch": {"pi": [256, 256], "qf": [256, 256]}},
+            policy_kwargs=_CROSSQ_SMALL,
             env_target_entropy=False,
         ),
         Preset("speq", "SPEQ: UTD 1 + a phase of N critic updates every F env steps", "speq", env_dropout=True),
