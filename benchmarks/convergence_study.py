@@ -20,7 +20,7 @@ have converged"), on checkpoints of SPEQ runs taken just before a phase:
 
 Each command writes a JSON file per checkpoint into ``--out`` and skips what is there. The signals:
 the relative change of the critics' values on a fixed probe batch of the buffer between two checks
-(the rule's, ``sb3_speq.speq.early_stopping.ConvergenceCheck``) and against the values ``--lags``
+(the rule's, ``sb3_speq.common.early_stopping.ConvergenceCheck``) and against the values ``--lags``
 checks earlier (a drift that the critics' update-to-update jitter hides), the Q-bias against the Monte-Carlo
 return (``sb3_speq.common.diagnostics.q_bias``) and the windowed training loss (the mean loss of each
 block of ``--check-freq`` updates).
@@ -131,7 +131,7 @@ def signals(args: argparse.Namespace, at: int) -> dict[str, Any]:
 
     from sb3_speq.common.buffers import transitions
     from sb3_speq.common.diagnostics import q_bias
-    from sb3_speq.speq.early_stopping import PROBE_SIZE
+    from sb3_speq.common.early_stopping import PROBE_SIZE
     from sb3_speq.speq.losses import COMPILE_MIN_UPDATES
 
     wrong = [n for n in args.n if n % args.check_freq or n > args.phase]

@@ -43,10 +43,10 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_speq import SPEQ
+from sb3_speq.common.callbacks import StabilizationCallback
+from sb3_speq.common.phase import PhaseStats
+from sb3_speq.common.schedule import phases_due
 from sb3_speq.presets import make_model
-from sb3_speq.speq.callbacks import StabilizationCallback
-from sb3_speq.speq.phase import PhaseStats
-from sb3_speq.speq.schedule import phases_due
 
 SYSTEMS = ["sac", "speq_no_phases", "speq", "droq"]
 #: what ``--systems`` takes: the four above (the default), sb3-contrib's CrossQ at its width and at SAC's, and

@@ -18,8 +18,7 @@ from pathlib import Path
 
 import torch as th
 
-from sb3_speq.speq.losses import target_subset
-from sb3_speq.speq.phase import FastStabilization
+from sb3_speq.speq.losses import FastStabilization, target_subset
 
 PIECES = (
     "batch indices",

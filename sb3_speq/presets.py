@@ -17,9 +17,9 @@ from stable_baselines3.common.preprocessing import get_action_dim
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_speq.common.checks import check_shared
+from sb3_speq.common.early_stopping import EarlyStopping
+from sb3_speq.common.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.crossq import SPEQCrossQ
-from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS, phases_due
 from sb3_speq.speq.speq import SPEQ
 
 #: per-environment settings: the MBPO target entropies of the authors' code, and the dropout rates of

@@ -9,9 +9,9 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ, NonFiniteLossError
+from sb3_speq.common import early_stopping
+from sb3_speq.common.early_stopping import EarlyStopping
 from sb3_speq.presets import make_model
-from sb3_speq.speq import early_stopping
-from sb3_speq.speq.early_stopping import EarlyStopping
 from tests.conftest import tiny_kwargs
 
 

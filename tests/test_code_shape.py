@@ -10,6 +10,7 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "sb3_speq"
 SPEQ_DIR = PACKAGE / "speq"
+COMMON_DIR = PACKAGE / "common"
 
 
 def runtime_imports(path: Path) -> set[str]:
@@ -40,7 +41,8 @@ def module_name(path: Path) -> str:
 
 
 def test_the_algorithm_s_modules_import_each_other_one_way() -> None:
-    graph = {module_name(path): runtime_imports(path) for path in SPEQ_DIR.glob("*.py") if path.name != "__init__.py"}
+    paths = [*SPEQ_DIR.glob("*.py"), *COMMON_DIR.glob("*.py")]
+    graph = {module_name(path): runtime_imports(path) for path in paths if path.name != "__init__.py"}
     graph = {module: {m for m in imports if m in graph} for module, imports in graph.items()}
     order: list[str] = []
     while graph:  # peel the modules that import nothing left; a circle never peels
@@ -52,10 +54,10 @@ def test_the_algorithm_s_modules_import_each_other_one_way() -> None:
     assert order.index("sb3_speq.speq.speq") == len(order) - 1, order
 
 
-def test_only_speq_py_writes_the_model_s_attributes() -> None:
-    """A phase, its validation and its schedule return what they computed; ``SPEQ`` keeps the counters."""
+def test_only_the_algorithm_writes_the_model_s_attributes() -> None:
+    """A phase, its stop rule and its schedule return what they computed; the model keeps the counters."""
     writes = []
-    for path in SPEQ_DIR.glob("*.py"):
+    for path in [*SPEQ_DIR.glob("*.py"), *COMMON_DIR.glob("*.py")]:
         if path.name == "speq.py":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
@@ -83,16 +85,25 @@ def test_no_code_is_packed_behind_fmt_skip() -> None:
 
 
 #: the files that make a phase: they know the networks, the buffer and the phase's settings, not the algorithm class
-PHASE_FILES = ("phase.py", "early_stopping.py", "losses.py")
+PHASE_FILES = (COMMON_DIR / "phase.py", COMMON_DIR / "early_stopping.py", SPEQ_DIR / "losses.py")
 
 
 def test_the_phase_knows_the_networks_not_the_algorithm_class() -> None:
-    for name in PHASE_FILES:
-        tree = ast.parse((SPEQ_DIR / name).read_text())
+    for path in PHASE_FILES:
+        tree = ast.parse(path.read_text())
         imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
-        assert not imported & {"sb3_speq.speq.speq", "sb3_speq.speq.stabilization"}, name  # not even for type hints
-    reads = {attr for name in PHASE_FILES for attr in re.findall(r"\bmodel\.(\w+)", (SPEQ_DIR / name).read_text())}
+        assert not imported & {"sb3_speq.speq.speq", "sb3_speq.common.stabilization"}, path  # not even for type hints
+    reads = {attr for path in PHASE_FILES for attr in re.findall(r"\bmodel\.(\w+)", path.read_text())}
     assert len(reads) <= 12, sorted(reads)
+
+
+def test_the_shared_phase_machinery_imports_no_algorithm() -> None:
+    # SPEQ and SPEQCrossQ both build on sb3_speq.common; it imports neither, not even for type hints
+    for path in COMMON_DIR.glob("*.py"):
+        tree = ast.parse(path.read_text())
+        imported = {node.module or "" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+        imported |= {alias.name for node in ast.walk(tree) if isinstance(node, ast.Import) for alias in node.names}
+        assert not [m for m in imported if m.startswith(("sb3_speq.speq", "sb3_speq.crossq"))], path.name
 
 
 def test_no_function_body_is_over_40_lines() -> None:

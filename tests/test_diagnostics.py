@@ -7,8 +7,8 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
+from sb3_speq.common.callbacks import StabilizationCallback
 from sb3_speq.common.diagnostics import q_bias
-from sb3_speq.speq.callbacks import StabilizationCallback
 from tests.conftest import tiny_kwargs
 
 

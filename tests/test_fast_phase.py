@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ
-from sb3_speq.speq import losses, phase
+from sb3_speq.speq import losses
 from tests.conftest import tiny_kwargs
 from tests.test_stabilization import same_start, snapshot, trained
 
@@ -109,7 +109,7 @@ def test_no_hidden_layer_critic() -> None:
 def test_a_critic_activation_other_than_relu_gives_the_reference_phase() -> None:
     """The fast path's loss is written for ReLU: a Tanh critic's phase computes what the reference phase does."""
     model = trained(policy_kwargs={"net_arch": [32, 32], "dropout_rate": 0.0, "activation_fn": th.nn.Tanh})
-    reason = phase.fast_path_unsupported(model.policy, model.replay_buffer, model.phase_settings(1))
+    reason = losses.fast_path_unsupported(model.policy, model.replay_buffer, model.phase_settings(1))
     assert reason == "activation_fn=Tanh (the fast path is written for ReLU)"
     restore = same_start(model)
     results = []

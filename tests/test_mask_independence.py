@@ -13,8 +13,7 @@ from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_speq import SPEQ
 from sb3_speq.common.dropout import MaskSampler
-from sb3_speq.speq.losses import RowCriticLoss
-from sb3_speq.speq.phase import FastStabilization
+from sb3_speq.speq.losses import FastStabilization, RowCriticLoss
 
 #: draws per side of each comparison; with one mask shared by equal-width layers these cases
 #: gave z of 7.6 to 12.3

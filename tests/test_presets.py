@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from sb3_speq import SPEQ
+from sb3_speq.common.early_stopping import EarlyStopping
 from sb3_speq.presets import PRESETS, Preset, dry_count, make_model, model_gradient_count
-from sb3_speq.speq.early_stopping import EarlyStopping
 
 
 @pytest.mark.parametrize(("preset", "millions"), [("sac", 0.9), ("droq", 12.3), ("speq", 5.4)])

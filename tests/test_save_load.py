@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -108,3 +110,20 @@ def test_a_subclass_with_kwargs_loads_with_overrides(tmp_path: Path) -> None:
         MySPEQ.load(tmp_path / "model", no_such_argument=1)
     with pytest.raises(ValueError, match=r"stabilization_freq must be"):
         MySPEQ.load(tmp_path / "model", stabilization_freq=-5)
+
+
+def test_a_model_saved_before_the_phase_machinery_moved_loads() -> None:
+    # saved by the tree of 327c5ce, which kept the schedule and the stop rule in sb3_speq.speq; the model
+    # pickled their classes by those paths (Pendulum-v1, net_arch [16], F = 200, N = 20, 300 env steps)
+    from sb3_speq.common.early_stopping import EarlyStopping
+    from sb3_speq.common.schedule import PhaseSchedule
+
+    path = Path(__file__).parent / "data" / "speq_saved_before_common.zip"
+    with zipfile.ZipFile(path) as archive:
+        saved = archive.read("data").decode()
+    assert "sb3_speq.speq.schedule.PhaseSchedule" in saved and "sb3_speq.speq.early_stopping.EarlyStopping" in saved
+    model = SPEQ.load(path, env=gym.make("Pendulum-v1"))
+    assert model.phase_schedule == PhaseSchedule(freq=200, learning_starts=100, n_updates=20, ran=1)
+    assert model.early_stopping == EarlyStopping(patience=200)
+    model.learn(200, reset_num_timesteps=False)  # and trains on: the phase at 400
+    assert model.num_timesteps == 500 and model.n_stabilization_phases == 2

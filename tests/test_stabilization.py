@@ -12,7 +12,8 @@ import pytest
 import torch as th
 
 from sb3_speq import SPEQ, NonFiniteLossError
-from sb3_speq.speq import phase
+from sb3_speq.common import phase
+from sb3_speq.speq import losses
 from tests.conftest import tiny_kwargs
 
 
@@ -172,7 +173,7 @@ def test_interrupted_phase_counts_every_applied_update(impl: str, monkeypatch: p
     model.learn(100)
     before = model.critic_updates_stabilization, model.total_gradient_steps
     calls = []
-    target = (phase.FastStabilization, "update") if impl == "fast" else (phase, "reference_update")
+    target = (losses.FastStabilization, "update") if impl == "fast" else (phase, "reference_update")
     original = getattr(*target)
 
     def interrupted(*args, **kwargs):  # type: ignore[no-untyped-def]

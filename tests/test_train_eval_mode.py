@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from sb3_speq import SPEQ, NonFiniteLossError
-from sb3_speq.speq import phase
+from sb3_speq.common import phase
+from sb3_speq.speq import losses
 from tests.conftest import tiny_kwargs
 
 Modes = tuple[bool, bool, bool]
@@ -24,13 +25,13 @@ def record_modes(model: SPEQ, monkeypatch: pytest.MonkeyPatch, impl: str) -> lis
     """The modes at each phase update of the ``impl`` path (online updates go through ``_critic_loss``)."""
     seen: list[Modes] = []
     if impl == "fast":
-        update = phase.FastStabilization.update
+        update = losses.FastStabilization.update
 
-        def fast_update(self: phase.FastStabilization, *args: object, **kwargs: object) -> object:
+        def fast_update(self: losses.FastStabilization, *args: object, **kwargs: object) -> object:
             seen.append(modes(model))
             return update(self, *args, **kwargs)  # type: ignore[arg-type]
 
-        monkeypatch.setattr(phase.FastStabilization, "update", fast_update)
+        monkeypatch.setattr(losses.FastStabilization, "update", fast_update)
     else:
         reference = phase.reference_update
 

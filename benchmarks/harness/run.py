@@ -154,10 +154,10 @@ def train_run(system: str, env_id: str, seed: int, args: dict) -> dict[str, Any]
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.monitor import Monitor
 
+    from sb3_speq.common.callbacks import StabilizationCallback
+    from sb3_speq.common.phase import PhaseStats
+    from sb3_speq.common.stabilization import OfflineStabilization
     from sb3_speq.presets import dry_count, make_model, model_gradient_count
-    from sb3_speq.speq.callbacks import StabilizationCallback
-    from sb3_speq.speq.phase import PhaseStats
-    from sb3_speq.speq.stabilization import OfflineStabilization
 
     th.set_num_threads(args["threads"])
     preset, overrides = system, args.get("overrides", {})

@@ -1,4 +1,7 @@
-"""Argument checks whose errors name the parameter and the value, shared by SPEQ, its presets and its RL Zoo plugin."""
+"""
+Argument checks whose errors name the parameter and the value, shared by SPEQ, its presets and its RL Zoo plugin,
+and the errors of a loss that is not finite.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +11,18 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
+
+class NonFiniteLossError(RuntimeError):
+    """A critic loss (or the convergence rule's change) became NaN or infinite; training stopped before stepping on it."""
+
+
+class NonFiniteLoss(Exception):
+    """
+    A loss is NaN or infinite (raised before any optimizer step on it), its message saying which and where
+    (``"critic loss is nan at update 3 of 600"``); ``train()`` and ``stabilize()`` raise it to the user as
+    :class:`NonFiniteLossError`, with where in training.
+    """
 
 
 def check_number(

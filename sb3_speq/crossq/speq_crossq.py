@@ -10,9 +10,9 @@ from sb3_contrib.crossq.policies import CrossQPolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples
 from torch.nn import functional as F
 
-from sb3_speq.speq.phase import PhaseSettings
-from sb3_speq.speq.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS
-from sb3_speq.speq.stabilization import OfflineStabilization
+from sb3_speq.common.phase import PhaseSettings
+from sb3_speq.common.schedule import LEARNING_STARTS, STABILIZATION_FREQ, STABILIZATION_STEPS
+from sb3_speq.common.stabilization import OfflineStabilization
 
 SelfSPEQCrossQ = TypeVar("SelfSPEQCrossQ", bound="SPEQCrossQ")
 

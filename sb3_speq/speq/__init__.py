@@ -1,5 +1,5 @@
-from sb3_speq.speq.callbacks import StabilizationCallback
-from sb3_speq.speq.phase import PhaseStats
+from sb3_speq.common.callbacks import StabilizationCallback
+from sb3_speq.common.phase import PhaseStats
 from sb3_speq.speq.policies import CnnPolicy, DropoutEnsembleCritic, MlpPolicy, MultiInputPolicy, SPEQPolicy
 from sb3_speq.speq.speq import SPEQ, NonFiniteLossError
 

@@ -1,18 +1,26 @@
 """
-SAC's critic loss, in its pieces and as one pure function of rows (:func:`phase_loss`) with its compilation
-(docs/performance.md): the online update, the reference phase and the fast phase all take it from here.
+SAC's critic loss, in its pieces and as one pure function of rows (:func:`phase_loss`) with its compilation, and
+SPEQ's fast phase update on it, the replay buffer frozen into one device tensor (docs/performance.md): the online
+update, the reference phase and the fast phase all take the loss from here.
 """
 
 from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any, cast
 
+import numpy as np
 import torch as th
+from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
+from stable_baselines3.common.utils import obs_as_tensor
+from stable_baselines3.common.vec_env import VecNormalize
 
+from sb3_speq.common.buffers import transitions
 from sb3_speq.common.dropout import MaskSampler
+from sb3_speq.common.phase import PhaseModel, PhaseSettings, critic_step
 from sb3_speq.speq.policies import DropoutEnsembleCritic, SPEQPolicy, ensemble_forward
 
 #: SB3's ``SquashedDiagGaussianDistribution`` epsilon in the tanh log-det correction
@@ -22,50 +30,12 @@ COMPILE_MIN_UPDATES = 10_000
 #: ``online_compile="auto"`` compiles the online critic loss from this many critic updates per rollout (on CPU):
 #: any UTD above SPEQ's 1, whose eager online update (and its random streams) stays SB3's
 ONLINE_COMPILE_MIN_UPDATES = 2
+#: states per forward pass when freezing the buffer
+_CHUNK = 65_536
 Params = Sequence[th.Tensor]
 #: the compiled :func:`phase_loss` per device type, made on first use and shared by every phase
 _COMPILED: dict[str, Callable[..., th.Tensor]] = {}
 _COMPILE_FAILED: list[str] = []
-
-
-class NonFiniteLossError(RuntimeError):
-    """A critic loss (or the convergence rule's change) became NaN or infinite; training stopped before stepping on it."""
-
-
-class NonFiniteLoss(Exception):
-    """
-    A loss is NaN or infinite (raised before any optimizer step on it), its message saying which and where
-    (``"critic loss is nan at update 3 of 600"``); ``train()`` and ``stabilize()`` raise it to the user as
-    :class:`NonFiniteLossError`, with where in training.
-    """
-
-
-def critic_step(
-    loss: th.Tensor,
-    optimizer: th.optim.Optimizer,
-    params: Iterable[th.Tensor],
-    target_params: Iterable[th.Tensor] | None,
-    tau: float,
-    check_finite: bool = True,
-) -> float:
-    """
-    The critics' optimizer step on ``loss`` and, unless ``target_params`` is ``None``, the targets' soft update
-    ``theta' <- (1 - tau) theta' + tau theta``: online training and both phase paths take this step.
-
-    :param check_finite: read the loss and raise :class:`NonFiniteLoss` before stepping if it is not finite
-    :return: the loss's value if it was read, else NaN
-    """
-    value = loss.item() if check_finite else math.nan
-    if check_finite and not math.isfinite(value):
-        raise NonFiniteLoss(f"critic loss is {value}")
-    optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
-    if target_params is not None:
-        with th.no_grad():
-            for target, param in zip(target_params, params):
-                target.lerp_(param, tau)
-    return value
 
 
 def target_subset(n_critics: int, n_target: int | None, device: th.device) -> th.Tensor | None:
@@ -280,3 +250,97 @@ def online_loss(
             warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
         return None
     return current or RowCriticLoss(policy, n_target, compile=True)
+
+
+def fast_path_unsupported(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> str | None:
+    """Why :class:`FastStabilization` cannot run this phase (``None``: it can)."""
+    if type(buffer) not in (ReplayBuffer, DictReplayBuffer):
+        return f"replay buffer class {type(buffer).__name__}"
+    if buffer.optimize_memory_usage:  # type: ignore[union-attr]
+        return "optimize_memory_usage=True"
+    if settings.updates != "critic":
+        return f"stabilization_updates={settings.updates!r}"
+    return row_loss_unsupported(policy, settings.use_sde)
+
+
+def phase_paths(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> dict[str, Any]:
+    """The path a phase takes (``"fast"`` or ``"reference"``), why not the fast one when asked, and whether compiled."""
+    fallback = fast_path_unsupported(policy, buffer, settings) if settings.impl == "fast" else None
+    return {
+        "phase_path": "fast" if settings.impl == "fast" and fallback is None else "reference",
+        "phase_fallback": fallback,
+        "phase_compile": wants_compile(settings.compile, policy.device, settings.n_updates, COMPILE_MIN_UPDATES),
+    }
+
+
+class FastStabilization:
+    """
+    The fast path of a phase: the buffer frozen into one device tensor of :func:`transition_rows` (exact in
+    distribution, since the actor cannot change during a phase), one gather per mini-batch, the loss a
+    :class:`RowCriticLoss`.
+
+    :param model: the model whose critics the phase trains
+    :param settings: the phase's settings
+    :param compile: run the loss compiled
+    """
+
+    def __init__(self, model: PhaseModel, settings: PhaseSettings, compile: bool = False):
+        buffer = model.replay_buffer  # one that fast_path_unsupported() accepts
+        assert buffer is not None
+        policy = cast(SPEQPolicy, model.policy)
+        self.loss = RowCriticLoss(policy, settings.n_target_critics, compile)
+        self.optimizer = policy.critic.optimizer
+        self.device = policy.device
+        self.batch_size = settings.batch_size
+        self.tau = settings.tau
+        self.ent_coef = model.current_ent_coef()
+        self.n_envs = buffer.n_envs
+        self.upper_bound = buffer.size()
+        self.table, self.widths = self._freeze(policy, buffer, model._vec_normalize_env, settings.gamma)
+
+    @property
+    def compiled(self) -> bool:
+        """Whether the loss runs compiled (``False`` after a failed compilation)."""
+        return self.loss.compiled
+
+    @th.no_grad()
+    def _freeze(
+        self, policy: SPEQPolicy, buffer: ReplayBuffer, vec_normalize: VecNormalize | None, gamma: float
+    ) -> tuple[th.Tensor, tuple[int, ...]]:
+        pos = np.repeat(np.arange(self.upper_bound), self.n_envs)
+        env = np.tile(np.arange(self.n_envs), self.upper_bound)
+        chunks = []
+        for start in range(0, len(pos), _CHUNK):
+            part = slice(start, start + _CHUNK)
+            data = transitions(buffer, pos[part], env[part], vec_normalize)
+            obs = obs_as_tensor(data["obs"], self.device)
+            next_obs = obs_as_tensor(data["next_obs"], self.device)
+            actions, rewards = (th.as_tensor(data[key], device=self.device) for key in ("actions", "rewards"))
+            discounts = gamma * (1.0 - th.as_tensor(data["dones"], device=self.device))
+            rows, widths = transition_rows(policy, obs, next_obs, actions, rewards, discounts)
+            chunks.append(rows)
+        return th.cat(chunks), widths
+
+    def sample_indices(self) -> th.Tensor:
+        """
+        Row indices of one uniform mini-batch over the buffer: on CPU drawn as SB3's ``ReplayBuffer.sample`` draws
+        them (the same batches for a seed), on GPU on the device.
+        """
+        if self.device.type == "cpu":
+            batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
+            if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream
+                return th.from_numpy(batch_inds)
+            env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
+            return th.from_numpy(batch_inds * self.n_envs + env_inds)
+        picks = th.randint(0, self.upper_bound, (self.batch_size,), device=self.device)
+        return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
+
+    def step(self, check_finite: bool = True) -> th.Tensor:
+        """One update on a uniform mini-batch of the buffer; returns the loss."""
+        return self.update(self.sample_indices(), check_finite)
+
+    def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
+        """One critic update on the frozen buffer's rows ``indices`` (:func:`reference_update`'s)."""
+        loss = self.loss(self.table.index_select(0, indices), self.widths, self.ent_coef)
+        critic_step(loss, self.optimizer, self.loss.params, self.loss.target_params, self.tau, check_finite)
+        return loss.detach()

@@ -16,15 +16,16 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, ReplayBufferSamples, Schedule, TrainFreq
 from stable_baselines3.common.utils import polyak_update
 
-from sb3_speq.common.checks import init_arguments
+from sb3_speq.common import schedule
+from sb3_speq.common.checks import NonFiniteLoss, NonFiniteLossError, init_arguments
 from sb3_speq.common.dropout import MaskSampler
-from sb3_speq.speq import losses, schedule
+from sb3_speq.common.early_stopping import EarlyStopping
+from sb3_speq.common.phase import PhaseSettings, critic_step
+from sb3_speq.common.stabilization import OfflineStabilization
+from sb3_speq.speq import losses
 from sb3_speq.speq.checks import check_settings
-from sb3_speq.speq.early_stopping import EarlyStopping
-from sb3_speq.speq.losses import NonFiniteLoss, NonFiniteLossError, RowCriticLoss
-from sb3_speq.speq.phase import PhaseSettings, phase_paths
+from sb3_speq.speq.losses import FastStabilization, RowCriticLoss
 from sb3_speq.speq.policies import CnnPolicy, MlpPolicy, MultiInputPolicy, SPEQPolicy
-from sb3_speq.speq.stabilization import OfflineStabilization
 
 SelfSPEQ = TypeVar("SelfSPEQ", bound="SPEQ")
 
@@ -77,7 +78,7 @@ class SPEQ(OfflineStabilization, SAC):
     :param n_target_critics: RedQ's target minimum over a random subset of this many critics (``None``: all)
     :param exploration: ``"sample"`` (SAC, the paper) or ``"mean"`` (the mean action plus ``action_noise``: SMR)
     :param early_stopping: adaptive phases (not in the paper): the convergence rule's
-        :class:`~sb3_speq.speq.early_stopping.EarlyStopping` (or a dict of its fields); N stays the maximum
+        :class:`~sb3_speq.common.early_stopping.EarlyStopping` (or a dict of its fields); N stays the maximum
     :param stats_window_size: window size for the rollout logging
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments for the policy (see :class:`SPEQPolicy`)
@@ -211,6 +212,12 @@ class SPEQ(OfflineStabilization, SAC):
             use_sde=self.use_sde,
         )
 
+    def phase_paths(self, settings: PhaseSettings) -> dict[str, Any]:
+        return losses.phase_paths(self.policy, self.replay_buffer, settings)
+
+    def fast_update(self, settings: PhaseSettings, compile: bool) -> FastStabilization:
+        return FastStabilization(self, settings, compile)
+
     def effective_paths(self) -> dict[str, Any]:
         """
         Which code paths this model's updates take under its current settings (what a run records beside its
@@ -221,7 +228,7 @@ class SPEQ(OfflineStabilization, SAC):
         """
         sampler = MaskSampler(self.policy.dropout_rate, self.policy.dropout_method)
         return {
-            **phase_paths(self.policy, self.replay_buffer, self.phase_settings(self.stabilization_steps)),
+            **self.phase_paths(self.phase_settings(self.stabilization_steps)),
             "online_compile": self._row_loss is not None and self._row_loss.compiled,
             "dropout_method": "none" if sampler.p == 0.0 else ("sparse" if sampler.sparse(self.device) else "torch"),
         }
@@ -243,7 +250,7 @@ class SPEQ(OfflineStabilization, SAC):
                 logs["ent_coef"].append(self.current_ent_coef().item())
                 loss = self._critic_loss(replay_data, self._row_loss)
                 try:
-                    value = losses.critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
+                    value = critic_step(loss, self.critic.optimizer, self.critic.parameters(), targets, self.tau)
                 except NonFiniteLoss as error:
                     raise NonFiniteLossError(f"online {error} at timestep {self.num_timesteps}") from None
                 logs["critic_loss"].append(value)

@@ -144,7 +144,7 @@ def _as_dict(early_stopping: Any) -> dict[str, Any] | None:
 
 def _objective(self: Any, objective: Any, trial: Any) -> float:
     """The sampler learns the YAML's ``policy_kwargs`` (merged, not replaced), the budget and the ``-params`` keys."""
-    from sb3_speq.speq.schedule import LEARNING_STARTS
+    from sb3_speq.common.schedule import LEARNING_STARTS
     from sb3_speq.zoo import hyperparams_opt
 
     custom, config = dict(self.custom_hyperparams or {}), self._hyperparams

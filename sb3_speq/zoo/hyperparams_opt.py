@@ -10,7 +10,7 @@ from typing import Any
 
 import optuna
 
-from sb3_speq.speq.schedule import LEARNING_STARTS
+from sb3_speq.common.schedule import LEARNING_STARTS
 
 #: the configured ``policy_kwargs`` of the trial being sampled (set around RL Zoo's objective)
 BASE_POLICY_KWARGS: contextvars.ContextVar[dict[str, Any] | None] = contextvars.ContextVar("BASE_POLICY_KWARGS", default=None)

@@ -8,8 +8,8 @@ from typing import TYPE_CHECKING
 from stable_baselines3.common.callbacks import BaseCallback
 
 if TYPE_CHECKING:
-    from sb3_speq.speq.phase import PhaseStats
-    from sb3_speq.speq.speq import SPEQ
+    from sb3_speq.common.phase import PhaseStats
+    from sb3_speq.common.stabilization import OfflineStabilization
 
 
 def find_callbacks(callback: BaseCallback | None) -> Iterator[BaseCallback]:
@@ -35,7 +35,7 @@ class StabilizationCallback(BaseCallback):
     :param verbose: verbosity level (the model's verbosity also prints one line per phase)
     """
 
-    model: SPEQ
+    model: OfflineStabilization
 
     def __init__(self, progress_bar: bool = False, verbose: int = 0):
         super().__init__(verbose)

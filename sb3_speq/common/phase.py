@@ -1,6 +1,7 @@
 """
-One stabilization phase (Algorithm 1 with G = N): its settings, the update loop, the plain reference update,
-the fast path (the replay buffer frozen into one device tensor, docs/performance.md) and the phase's result.
+One stabilization phase (Algorithm 1 with G = N) on any SB3 off-policy algorithm's critics: its settings, the
+update loop, the critics' optimizer step, the plain reference update and the phase's result. An algorithm may
+give it a faster update (``PhaseModel.phase_paths``; SPEQ's frozen buffer, docs/performance.md).
 """
 
 from __future__ import annotations
@@ -8,39 +9,25 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 import numpy as np
 import torch as th
-from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 from stable_baselines3.common.logger import Logger
+from stable_baselines3.common.policies import BaseModel
 from stable_baselines3.common.type_aliases import ReplayBufferSamples
-from stable_baselines3.common.utils import obs_as_tensor
-from stable_baselines3.common.vec_env import VecNormalize
 
-from sb3_speq.common.buffers import transitions
+from sb3_speq.common.checks import NonFiniteLoss
 from sb3_speq.common.diagnostics import CriticModel, q_bias
-from sb3_speq.speq.early_stopping import ConvergenceCheck, ConvergenceStats, EarlyStopping
-from sb3_speq.speq.losses import (
-    COMPILE_MIN_UPDATES,
-    NonFiniteLoss,
-    RowCriticLoss,
-    critic_step,
-    row_loss_unsupported,
-    transition_rows,
-    wants_compile,
-)
-from sb3_speq.speq.policies import SPEQPolicy
+from sb3_speq.common.early_stopping import ConvergenceCheck, ConvergenceStats, EarlyStopping
 
 #: updates per block: the phase reads its losses (and checks them on GPU) once per block
 BLOCK = 500
 #: ``critic_loss_start`` / ``critic_loss_end`` average this many updates (fewer in a phase of under 1,000)
 LOSS_WINDOW = 500
-#: states per forward pass when freezing the buffer
-_CHUNK = 65_536
 
 
 @dataclass(frozen=True)
@@ -75,17 +62,77 @@ class PhaseSettings:
     target_update: bool = True
 
 
-class PhaseModel(CriticModel, Protocol):
-    """What a phase reads of its model: the networks, the buffer and the two updates of the reference path."""
+class PhasePolicy(Protocol):
+    """What a phase reads of its model's policy (SPEQ's and CrossQ's alike)."""
 
     @property
-    def policy(self) -> SPEQPolicy: ...
+    def actor(self) -> BaseModel: ...
+
+    @property
+    def critic(self) -> BaseModel: ...
+
+    @property
+    def device(self) -> th.device: ...
+
+    def set_training_mode(self, mode: bool) -> None: ...
+
+
+class FastUpdate(Protocol):
+    """A faster phase update than :func:`reference_update`, the same in distribution (SPEQ's frozen buffer)."""
+
+    @property
+    def compiled(self) -> bool:
+        """Whether its loss runs compiled (``False`` after a failed compilation)."""
+
+    def step(self, check_finite: bool = True) -> th.Tensor: ...
+
+
+class PhaseModel(CriticModel, Protocol):
+    """
+    What a phase reads of its model: the networks, the buffer, the two updates of the reference path, and the
+    path its updates take (:meth:`phase_paths`, and :meth:`fast_update` when that is ``"fast"``).
+    """
+
+    @property
+    def policy(self) -> PhasePolicy: ...
 
     def current_ent_coef(self) -> th.Tensor: ...
 
     def _critic_loss(self, replay_data: ReplayBufferSamples) -> th.Tensor: ...
 
     def _actor_update(self, replay_data: ReplayBufferSamples) -> None: ...
+
+    def phase_paths(self, settings: PhaseSettings) -> dict[str, Any]: ...
+
+    def fast_update(self, settings: PhaseSettings, compile: bool) -> FastUpdate: ...
+
+
+def critic_step(
+    loss: th.Tensor,
+    optimizer: th.optim.Optimizer,
+    params: Iterable[th.Tensor],
+    target_params: Iterable[th.Tensor] | None,
+    tau: float,
+    check_finite: bool = True,
+) -> float:
+    """
+    The critics' optimizer step on ``loss`` and, unless ``target_params`` is ``None``, the targets' soft update
+    ``theta' <- (1 - tau) theta' + tau theta``: online training and every phase path take this step.
+
+    :param check_finite: read the loss and raise :class:`NonFiniteLoss` before stepping if it is not finite
+    :return: the loss's value if it was read, else NaN
+    """
+    value = loss.item() if check_finite else math.nan
+    if check_finite and not math.isfinite(value):
+        raise NonFiniteLoss(f"critic loss is {value}")
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    if target_params is not None:
+        with th.no_grad():
+            for target, param in zip(target_params, params):
+                target.lerp_(param, tau)
+    return value
 
 
 @dataclass(frozen=True)
@@ -171,27 +218,6 @@ class PhaseStats(Mapping[str, float]):
         return f"{line}\n  critics' change: {c.first:.4g} -> smallest {best} -> {c.last:.4g}; {ended}"
 
 
-def fast_path_unsupported(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> str | None:
-    """Why :class:`FastStabilization` cannot run this phase (``None``: it can)."""
-    if type(buffer) not in (ReplayBuffer, DictReplayBuffer):
-        return f"replay buffer class {type(buffer).__name__}"
-    if buffer.optimize_memory_usage:  # type: ignore[union-attr]
-        return "optimize_memory_usage=True"
-    if settings.updates != "critic":
-        return f"stabilization_updates={settings.updates!r}"
-    return row_loss_unsupported(policy, settings.use_sde)
-
-
-def phase_paths(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> dict[str, Any]:
-    """The path a phase takes (``"fast"`` or ``"reference"``), why not the fast one when asked, and whether compiled."""
-    fallback = fast_path_unsupported(policy, buffer, settings) if settings.impl == "fast" else None
-    return {
-        "phase_path": "fast" if settings.impl == "fast" and fallback is None else "reference",
-        "phase_fallback": fallback,
-        "phase_compile": wants_compile(settings.compile, policy.device, settings.n_updates, COMPILE_MIN_UPDATES),
-    }
-
-
 def reference_update(model: PhaseModel, settings: PhaseSettings, check_finite: bool = True) -> th.Tensor:
     """
     One stabilization update written plainly with SB3's pieces: ``settings.updates`` is ``"critic"`` (the paper)
@@ -204,84 +230,17 @@ def reference_update(model: PhaseModel, settings: PhaseSettings, check_finite: b
     if settings.updates in ("critic", "critic_actor"):
         loss = model._critic_loss(replay_data)
         critic = model.policy.critic
-        targets = model.policy.critic_target.parameters() if settings.target_update else None
+        targets = model.policy.critic_target.parameters() if settings.target_update else None  # type: ignore[attr-defined]
         critic_step(loss, critic.optimizer, critic.parameters(), targets, settings.tau, check_finite)
     if settings.updates in ("critic_actor", "actor"):
         model._actor_update(replay_data)
     return loss.detach()
 
 
-class FastStabilization:
-    """
-    The fast path of a phase: the buffer frozen into one device tensor of :func:`transition_rows` (exact in
-    distribution, since the actor cannot change during a phase), one gather per mini-batch, the loss a
-    :class:`RowCriticLoss`.
-
-    :param model: the model whose critics the phase trains
-    :param settings: the phase's settings
-    :param compile: run the loss compiled
-    """
-
-    def __init__(self, model: PhaseModel, settings: PhaseSettings, compile: bool = False):
-        buffer = model.replay_buffer  # one that fast_path_unsupported() accepts
-        assert buffer is not None
-        self.loss = RowCriticLoss(model.policy, settings.n_target_critics, compile)
-        self.optimizer = model.policy.critic.optimizer
-        self.device = model.policy.device
-        self.batch_size = settings.batch_size
-        self.tau = settings.tau
-        self.ent_coef = model.current_ent_coef()
-        self.n_envs = buffer.n_envs
-        self.upper_bound = buffer.size()
-        self.table, self.widths = self._freeze(model.policy, buffer, model._vec_normalize_env, settings.gamma)
-
-    @th.no_grad()
-    def _freeze(
-        self, policy: SPEQPolicy, buffer: ReplayBuffer, vec_normalize: VecNormalize | None, gamma: float
-    ) -> tuple[th.Tensor, tuple[int, ...]]:
-        pos = np.repeat(np.arange(self.upper_bound), self.n_envs)
-        env = np.tile(np.arange(self.n_envs), self.upper_bound)
-        chunks = []
-        for start in range(0, len(pos), _CHUNK):
-            part = slice(start, start + _CHUNK)
-            data = transitions(buffer, pos[part], env[part], vec_normalize)
-            obs = obs_as_tensor(data["obs"], self.device)
-            next_obs = obs_as_tensor(data["next_obs"], self.device)
-            actions, rewards = (th.as_tensor(data[key], device=self.device) for key in ("actions", "rewards"))
-            discounts = gamma * (1.0 - th.as_tensor(data["dones"], device=self.device))
-            rows, widths = transition_rows(policy, obs, next_obs, actions, rewards, discounts)
-            chunks.append(rows)
-        return th.cat(chunks), widths
-
-    def sample_indices(self) -> th.Tensor:
-        """
-        Row indices of one uniform mini-batch over the buffer: on CPU drawn as SB3's ``ReplayBuffer.sample`` draws
-        them (the same batches for a seed), on GPU on the device.
-        """
-        if self.device.type == "cpu":
-            batch_inds = np.random.randint(0, self.upper_bound, size=self.batch_size)
-            if self.n_envs == 1:  # numpy draws nothing for a range of one value: same stream
-                return th.from_numpy(batch_inds)
-            env_inds = np.random.randint(0, high=self.n_envs, size=(self.batch_size,))
-            return th.from_numpy(batch_inds * self.n_envs + env_inds)
-        picks = th.randint(0, self.upper_bound, (self.batch_size,), device=self.device)
-        return picks * self.n_envs + th.randint(0, self.n_envs, (self.batch_size,), device=self.device)
-
-    def step(self, check_finite: bool = True) -> th.Tensor:
-        """One update on a uniform mini-batch of the buffer; returns the loss."""
-        return self.update(self.sample_indices(), check_finite)
-
-    def update(self, indices: th.Tensor, check_finite: bool = True) -> th.Tensor:
-        """One critic update on the frozen buffer's rows ``indices`` (:func:`reference_update`'s)."""
-        loss = self.loss(self.table.index_select(0, indices), self.widths, self.ent_coef)
-        critic_step(loss, self.optimizer, self.loss.params, self.loss.target_params, self.tau, check_finite)
-        return loss.detach()
-
-
 class Phase:
     """
     One stabilization phase of ``model``: :meth:`run` makes up to N updates, fewer when the convergence rule ends
-    it, on the fast path where it applies, and returns a :class:`PhaseStats`. It changes the networks and their
+    it, on the model's fast update where it has one, and returns a :class:`PhaseStats`. It changes the networks and their
     modes only (back to eval mode when it ends, even when an update fails); ``applied`` counts the updates made,
     for the model's counters.
 
@@ -296,7 +255,7 @@ class Phase:
         self.settings = settings
         self.number = number
         self.progress_bar = progress_bar
-        paths = phase_paths(model.policy, model.replay_buffer, settings)
+        paths = model.phase_paths(settings)
         #: why the fast path cannot run this phase (``None``: it runs, or the reference path was asked for)
         self.fallback: str | None = paths["phase_fallback"]
         self.fast_path = paths["phase_path"] == "fast"
@@ -310,20 +269,19 @@ class Phase:
         model, settings = self.model, self.settings
         bias_before = q_bias(model)
         start = time.perf_counter()
-        fast: FastStabilization | None = None
+        fast: FastUpdate | None = None
         pbar = None
         try:  # whatever fails (a missing progress bar package, Ctrl-C, a bad loss), nothing stays attached
             with update_modes(model.policy, critic_only=settings.updates == "critic"):
                 pbar = self._progress_bar()
-                fast = FastStabilization(model, settings, compile=self.compile) if self.fast_path else None
+                fast = model.fast_update(settings, self.compile) if self.fast_path else None
                 check = self._convergence_check()
                 done = self._updates(fast, check, pbar)
         finally:
-            if fast is not None:
-                fast.optimizer.zero_grad(set_to_none=True)
+            model.policy.critic.optimizer.zero_grad(set_to_none=True)
             if pbar is not None:
                 pbar.close()
-        compiled = fast is not None and fast.loss.compiled  # compilation can fail and fall back
+        compiled = fast is not None and fast.compiled  # compilation can fail and fall back
         convergence = check.finish() if check is not None else None
         return self._stats(done, time.perf_counter() - start, compiled, bias_before, convergence)
 
@@ -367,7 +325,7 @@ class Phase:
             convergence=convergence,
         )
 
-    def _updates(self, fast: FastStabilization | None, check: ConvergenceCheck | None, pbar: Any) -> int:
+    def _updates(self, fast: FastUpdate | None, check: ConvergenceCheck | None, pbar: Any) -> int:
         """The update loop: N updates, the convergence check every ``check_freq`` and at N; returns the updates made."""
         n = self.settings.n_updates
         # On CPU reading the loss costs nothing, so every update checks it before its optimizer step;
@@ -405,14 +363,14 @@ class Phase:
 
 
 @contextmanager
-def update_modes(policy: SPEQPolicy, critic_only: bool) -> Iterator[None]:
+def update_modes(policy: Any, critic_only: bool) -> Iterator[None]:
     """
     The networks' modes of a phase: the critics in training mode (dropout on), the target's as configured, the
     actor frozen in eval mode for critic-only phases; eval mode again after, whatever happens.
     """
     try:
         policy.set_training_mode(True)
-        if hasattr(policy, "critic_target"):  # CrossQ's policy has no target network
+        if hasattr(policy, "critic_target"):  # CrossQ's policy has none
             policy.critic_target.set_training_mode(policy.target_dropout)
         if critic_only:
             policy.actor.set_training_mode(False)
