@@ -18,7 +18,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from sb3_speq.common import schedule
 from sb3_speq.common.callbacks import StabilizationCallback, phase_listeners
 from sb3_speq.common.checks import NonFiniteLoss, NonFiniteLossError, check_number
-from sb3_speq.common.phase import FastUpdate, Phase, PhaseModel, PhaseSettings, PhaseStats
+from sb3_speq.common.phase import Phase, PhaseModel, PhaseSettings, PhaseStats
 
 SelfStabilized = TypeVar("SelfStabilized", bound="OfflineStabilization")
 
@@ -38,7 +38,7 @@ class OfflineStabilization(OffPolicyAlgorithm):
     algorithm listed after this class in a subclass's bases. That algorithm calls :meth:`_init_stabilization`
     before SB3's constructor and provides :meth:`phase_settings` and what a
     :class:`~sb3_speq.common.phase.PhaseModel` reads; its phases take :func:`~sb3_speq.common.phase.reference_update`
-    unless it gives a faster update (:meth:`phase_paths`, :meth:`fast_update`).
+    unless it gives a faster update (:meth:`phase_paths`).
     """
 
     policy: Any
@@ -72,15 +72,13 @@ class OfflineStabilization(OffPolicyAlgorithm):
 
     def phase_paths(self, settings: PhaseSettings) -> dict[str, Any]:
         """
-        The path a phase with ``settings`` takes: ``phase_path`` ``"fast"`` (:meth:`fast_update`) or
-        ``"reference"``, ``phase_fallback`` (why not the fast one, when it was asked for) and ``phase_compile``.
+        The path a phase with ``settings`` takes: ``phase_path``, ``"reference"`` here (an algorithm with a faster
+        update returns ``"fast"`` and gives the update as ``fast_update(settings, compile)``, a
+        :class:`~sb3_speq.common.phase.FastUpdate`), ``phase_fallback`` (why not the fast one, when it was asked
+        for) and ``phase_compile``.
         """
         fallback = None if settings.impl == "reference" else f"{type(self).__name__} has no fast phase update"
         return {"phase_path": "reference", "phase_fallback": fallback, "phase_compile": False}
-
-    def fast_update(self, settings: PhaseSettings, compile: bool) -> FastUpdate:
-        """The fast phase update, where :meth:`phase_paths` says ``"fast"``."""
-        raise NotImplementedError(f"{type(self).__name__} has no fast phase update")
 
     def _read_settings(self) -> None:
         """

@@ -229,29 +229,6 @@ class RowCriticLoss:
         return self(rows, widths, ent_coef)
 
 
-def online_loss(
-    policy: SPEQPolicy,
-    setting: bool | str,
-    per_rollout: int,
-    use_sde: bool,
-    n_target: int | None,
-    current: RowCriticLoss | None = None,
-) -> RowCriticLoss | None:
-    """
-    The online critic loss that ``online_compile`` (``setting``) asks for with ``per_rollout`` critic updates per
-    rollout: a compiled :class:`RowCriticLoss` (``current`` if there is one) where the policy allows it, else
-    ``None``, SB3's eager loss (with a warning when ``online_compile=True`` cannot be honoured).
-    """
-    if not wants_compile(setting, policy.device, per_rollout, ONLINE_COMPILE_MIN_UPDATES):
-        return None
-    reason = row_loss_unsupported(policy, use_sde)
-    if reason is not None:
-        if setting is True:
-            warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
-        return None
-    return current or RowCriticLoss(policy, n_target, compile=True)
-
-
 def fast_path_unsupported(policy: SPEQPolicy, buffer: ReplayBuffer | None, settings: PhaseSettings) -> str | None:
     """Why :class:`FastStabilization` cannot run this phase (``None``: it can)."""
     if type(buffer) not in (ReplayBuffer, DictReplayBuffer):

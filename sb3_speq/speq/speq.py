@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -269,12 +270,23 @@ class SPEQ(OfflineStabilization, SAC):
         self._record_counters()
 
     def _choose_online_loss(self) -> None:
-        """The online critic loss, chosen once per setup and ``learn()`` (:func:`~sb3_speq.speq.losses.online_loss`)."""
+        """
+        The online critic loss, chosen once per setup and ``learn()``: the compiled :class:`RowCriticLoss` where
+        ``online_compile`` asks for it for this many critic updates per rollout and the policy allows it (kept once
+        made), else SB3's eager loss (``None``; with a warning when ``online_compile=True`` cannot be honoured).
+        """
         # gradient_steps=-1: as many updates as env steps in the rollout (SB3)
         rollout = self.train_freq.frequency if isinstance(self.train_freq, TrainFreq) else 1
         per_rollout = (self.gradient_steps if self.gradient_steps > 0 else rollout * self.n_envs) * self.sample_reuse
-        settings = (self.online_compile, per_rollout, self.use_sde, self.n_target_critics)
-        self._row_loss = losses.online_loss(self.policy, *settings, current=self._row_loss)
+        reason = losses.row_loss_unsupported(self.policy, self.use_sde)
+        if not losses.wants_compile(self.online_compile, self.device, per_rollout, losses.ONLINE_COMPILE_MIN_UPDATES):
+            self._row_loss = None
+        elif reason is not None:
+            if self.online_compile is True:
+                warnings.warn(f"SPEQ: online_compile=True, but the online critic loss runs eager ({reason})")
+            self._row_loss = None
+        else:
+            self._row_loss = self._row_loss or RowCriticLoss(self.policy, self.n_target_critics, compile=True)
 
     def _critic_loss(self, replay_data: ReplayBufferSamples, row_loss: RowCriticLoss | None = None) -> th.Tensor:
         """
