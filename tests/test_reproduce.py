@@ -622,3 +622,25 @@ def test_the_report_refuses_a_missing_minutes_file(tmp_path: Path) -> None:
     command = [sys.executable, str(ROOT / "benchmarks" / "reproduce.py"), "report", "--out", str(tmp_path)]
     result = subprocess.run([*command, "--minutes", "nope.json"], capture_output=True, text=True, timeout=120, check=False)
     assert result.returncode == 2 and "--minutes: no file nope.json" in result.stderr
+
+
+def test_against_crossq_at_equal_env_steps_and_at_equal_minutes() -> None:
+    # SPEQ evaluates twice at 50k (before and after a phase, 5 minutes apart); CrossQ reaches 100k in 30 minutes
+    versus, stats = harness_module("versus"), harness_module("stats")
+    curves = {
+        ("speq", 0): [(50_000, 20.0, 100.0), (50_000, 25.0, 150.0), (100_000, 60.0, 300.0)],
+        ("speq", 1): [(50_000, 20.0, 100.0), (50_000, 25.0, 150.0), (100_000, 60.0, 500.0)],
+        ("crossq_small", 0): [(50_000, 10.0, 200.0), (100_000, 30.0, 400.0)],
+        ("crossq_small", 1): [(50_000, 10.0, 200.0), (100_000, 30.0, 600.0)],
+    }
+    rows = [
+        {"system": s, "env": "A-v0", "seed": seed, "env_steps": steps, "gradient_steps": steps, "minutes": m, "mean_return": r}
+        for (s, seed), points in curves.items()
+        for steps, m, r in points
+    ]
+    table = "\n".join(versus.versus_table(rows, stats.final_rows(rows), "minutes (measured alike)"))
+    assert "| A-v0 | speq | 0, 1 | 100,000 | 60.0 | 400.0 +- 141.4 |" in table, table
+    assert "| A-v0 | SPEQ against CrossQ at width 256: speq - crossq_small | -100.0 |" in table, table
+    # within CrossQ's 30 minutes SPEQ's last evaluation is the one after its phase at 50k: 150 against 500
+    assert "| A-v0 | speq - crossq_small | 30.0 | 150.0 | 500.0 | -350.0 |" in table, table
+    assert versus.versus_table([r for r in rows if r["system"] == "speq"], stats.final_rows(rows[:6]), "m") == []

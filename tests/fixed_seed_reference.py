@@ -1,9 +1,9 @@
 """
-Fixed-seed eager runs whose every number is recorded (``tests/data/refactor_reference.npz``), so
+Fixed-seed eager runs whose every number is recorded (``tests/data/fixed_seed_reference.npz``), so
 that a change meant to move code and not numbers can be checked bit for bit on the kernels that recorded
-them, and within a tolerance on any others (``tests/test_refactor_reference.py``).
+them, and within a tolerance on any others (``tests/test_fixed_seed_reference.py``).
 
-    python -m tests.refactor_reference   # rewrite the reference (only when numbers are meant to change)
+    python -m tests.fixed_seed_reference   # rewrite the reference (only when numbers are meant to change)
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ import torch as th
 
 from sb3_speq import SPEQ, PhaseStats, StabilizationCallback
 
-REFERENCE = Path(__file__).parent / "data" / "refactor_reference.npz"
+REFERENCE = Path(__file__).parent / "data" / "fixed_seed_reference.npz"
 #: statistics that measure time, not numbers
 TIMING_KEYS = ("seconds", "updates_per_second", "val_seconds")
 #: the runs: Pendulum-v1, 2,000 env steps, phases at 1,000 and 2,000, with and without early stopping; and

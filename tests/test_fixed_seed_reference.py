@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tests.refactor_reference import CASES, REFERENCE, platform, run
+from tests.fixed_seed_reference import CASES, REFERENCE, platform, run
 
 #: one ulp on every parameter before the fixed-buffer updates moved them by at most 5e-7 (measured)
 ATOL, RTOL = 1e-4, 1e-3

@@ -1,0 +1,107 @@
+"""
+``report``'s comparison with CrossQ: SAC, SPEQ, DroQ, sb3-contrib's CrossQ and SPEQ's phases on CrossQ's critics
+at the runs' last env step and at equal minutes, with the differences of their mean scores and their intervals.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from harness.stats import difference_ci, mean_std, welch_ci
+
+#: the systems of the comparison, in the order of its table
+SYSTEMS = ["sac", "speq", "droq", "crossq_small", "crossq", "speq_crossq"]
+#: the differences it reports: (a, b, what a - b measures)
+PAIRS = [
+    ("speq", "crossq_small", "SPEQ against CrossQ at width 256"),
+    ("speq", "crossq", "SPEQ against CrossQ at its default width"),
+    ("speq_crossq", "crossq_small", "what the phases add to CrossQ's critics"),
+    ("speq_crossq", "speq", "CrossQ's critics against SPEQ's, both with phases"),
+]
+
+
+def interval_cells(x: np.ndarray, y: np.ndarray, a: str, b: str) -> str:
+    """``mean(x) - mean(y)`` with its 95% bootstrap and Welch intervals, as table cells (none over one seed)."""
+    single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
+    if single:  # an interval over one run would hide that side's spread
+        none = f"none: one seed of {' and '.join(single)}"
+        return f"{x.mean() - y.mean():,.1f} | {none} | {none}"
+    boot, welch = difference_ci(x, y), welch_ci(x, y)
+    return f"{x.mean() - y.mean():,.1f} | [{boot[0]:,.1f}, {boot[1]:,.1f}] | [{welch[0]:,.1f}, {welch[1]:,.1f}]"
+
+
+def score_at(rows: list[dict], minutes: float) -> float:
+    """
+    A run's score once it has used ``minutes``: its last evaluation within them (its first if none is). ``rows``
+    are the run's evaluations in the order they were made.
+    """
+    within = [r for r in rows if r["minutes"] <= minutes] or rows[:1]
+    return float(within[-1]["mean_return"])
+
+
+def versus_table(rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str) -> list[str]:
+    """
+    Where CrossQ ran: per env, each system's seeds, gradient steps, minutes and score at the last env step, the
+    means over the envs where every system of the table ran, and the differences of :data:`PAIRS` at equal env
+    steps and at equal minutes (the minutes of the faster system of the pair, each run's score its last
+    evaluation within them).
+    """
+    systems = [s for s in SYSTEMS if any(k[0] == s for k in final)]
+    if not any(s.startswith("crossq") or s == "speq_crossq" for s in systems):
+        return []
+    envs = sorted({k[1] for k in final if k[0] in systems})
+    runs = {(s, e): [v for k, v in sorted(final.items()) if k[:2] == (s, e)] for s in systems for e in envs}
+    lines = ["", f"Against CrossQ at the last env step (score rule and +- as above; {minutes_label}):", ""]
+    lines += ["| env | system | seeds | gradient steps | minutes | score |", "|---|---|---|---|---|---|"]
+    for e in envs:
+        for s in systems:
+            if group := runs[(s, e)]:
+                lines.append(
+                    f"| {e} | {s} | {', '.join(str(v['seed']) for v in group)} | "
+                    f"{np.mean([v['gradient_steps'] for v in group]):,.0f} | {np.mean([v['minutes'] for v in group]):,.1f} | "
+                    f"{mean_std([v['mean_return'] for v in group])} |"
+                )
+    everywhere = [s for s in systems if all(runs[(s, e)] for e in envs)]
+    if len(envs) > 1 and everywhere:
+        for s in everywhere:
+            grads, minutes, score = (
+                np.mean([np.mean([v[key] for v in runs[(s, e)]]) for e in envs])
+                for key in ("gradient_steps", "minutes", "mean_return")
+            )
+            lines.append(f"| mean of {len(envs)} envs | {s} | - | {grads:,.0f} | {minutes:,.1f} | {score:,.1f} |")
+    differences, at_minutes = [], []
+    for e in envs:
+        for a, b, what in PAIRS:
+            if not (runs.get((a, e)) and runs.get((b, e))):
+                continue
+            x, y = (np.array([v["mean_return"] for v in runs[(s, e)]]) for s in (a, b))
+            differences.append(f"| {e} | {what}: {a} - {b} | {interval_cells(x, y, a, b)} |")
+            budget = min(np.mean([v["minutes"] for v in runs[(s, e)]]) for s in (a, b))
+            if not np.isfinite(budget):
+                continue
+            per_run = {s: np.array([score_at(curve(rows, v), budget) for v in runs[(s, e)]]) for s in (a, b)}
+            at_minutes.append(
+                f"| {e} | {a} - {b} | {budget:,.1f} | {per_run[a].mean():,.1f} | {per_run[b].mean():,.1f} | "
+                f"{interval_cells(per_run[a], per_run[b], a, b)} |"
+            )
+    header = "| env | difference | mean | 95% bootstrap interval | 95% Welch t interval |"
+    if differences:
+        lines += ["", "The differences at the last env step (interval rules as above):", "", header, "|---|---|---|---|---|"]
+        lines += differences
+    if at_minutes:
+        lines += [
+            "",
+            "The same pairs at equal minutes: each run's last evaluation within the minutes the faster system of the "
+            "pair takes to the last env step (its mean over seeds):",
+            "",
+            "| env | difference | minutes | score of a | score of b | mean | 95% bootstrap interval | 95% Welch t interval |",
+            "|---|---|---|---|---|---|---|---|",
+            *at_minutes,
+        ]
+    return lines
+
+
+def curve(rows: list[dict], last: dict) -> list[dict]:
+    """The evaluations of the run whose last row is ``last``, in the order they were made."""
+    key = (last["system"], last["env"], last["seed"])
+    return [r for r in rows if (r["system"], r["env"], r["seed"]) == key]
