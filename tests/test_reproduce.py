@@ -644,3 +644,21 @@ def test_against_crossq_at_equal_env_steps_and_at_equal_minutes() -> None:
     # within CrossQ's 30 minutes SPEQ's last evaluation is the one after its phase at 50k: 150 against 500
     assert "| A-v0 | speq - crossq_small | 30.0 | 150.0 | 500.0 | -350.0 |" in table, table
     assert versus.versus_table([r for r in rows if r["system"] == "speq"], stats.final_rows(rows[:6]), "m") == []
+
+
+def test_the_phase_diagnostics_put_crossq_s_critics_beside_speq_s(tmp_path: Path) -> None:
+    versus = harness_module("versus")
+    (tmp_path / "phases").mkdir()
+    header = "phase,env_steps,normalized_q_bias_before,normalized_q_bias_after,critic_loss_start,critic_loss_end\n"
+    phases = {
+        "speq__A-v0__0": ["1,10000,-0.2,-0.1,4.0,2.0", "2,20000,-0.4,-0.3,6.0,4.0"],
+        "speq__A-v0__1": ["1,10000,-0.2,-0.1,4.0,2.0", "2,20000,-0.2,-0.1,8.0,6.0"],
+    }
+    for name, lines in phases.items():
+        (tmp_path / "phases" / f"{name}.csv").write_text(header + "\n".join(lines) + "\n")
+    assert versus.phase_diagnostics_table(tmp_path) == []  # only SPEQ's critics: nothing to put beside them
+    (tmp_path / "phases" / "speq_crossq__A-v0__0.csv").write_text(header + "1,10000,0.5,1.5,1.0,3.0\n")
+    table = "\n".join(versus.phase_diagnostics_table(tmp_path))
+    # SPEQ: the mean over its four phases, then its last phases' mean over the two seeds
+    assert "| speq | A-v0 | 2 | 2.0 | -0.250 | -0.150 | 5.500 | 3.500 | -0.300 | -0.200 | 7.000 | 5.000 |" in table, table
+    assert "| speq_crossq | A-v0 | 1 | 1.0 | 0.500 | 1.500 | 1.000 | 3.000 | 0.500 | 1.500 | 1.000 | 3.000 |" in table, table

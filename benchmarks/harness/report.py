@@ -21,7 +21,7 @@ from harness.tables import (
     provenance_table,
     sawtooth_table,
 )
-from harness.versus import versus_table
+from harness.versus import phase_diagnostics_table, versus_table
 
 
 def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | None = None) -> None:
@@ -80,6 +80,7 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
         sawtooth=sawtooth_table(main_rows, out),
         anchors=anchor_table(anchors, final, max(r["env_steps"] for r in main_rows)) if anchors is not None else [],
         versus=versus_table(main_rows, final, minutes_label),
+        phase_diagnostics=phase_diagnostics_table(out),
     )
     if (out / "before_mask_fix" / "runs").is_dir():
         before = final_rows([r for r in load(out / "before_mask_fix") if not r["budget_of"]])

@@ -5,8 +5,11 @@ at the runs' last env step and at equal minutes, with the differences of their m
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
+from harness.records import load_phases, system_rank
 from harness.stats import difference_ci, mean_std, welch_ci
 
 #: the systems of the comparison, in the order of its table
@@ -105,3 +108,33 @@ def curve(rows: list[dict], last: dict) -> list[dict]:
     """The evaluations of the run whose last row is ``last``, in the order they were made."""
     key = (last["system"], last["env"], last["seed"])
     return [r for r in rows if (r["system"], r["env"], r["seed"]) == key]
+
+
+def phase_diagnostics_table(out: Path) -> list[str]:
+    """
+    Where SPEQ's phases ran on CrossQ's critics: per system and env with phases, the Q-bias (normalised by the
+    discounted Monte-Carlo return) and the critic loss at each phase's start and end, as the mean over phases
+    and seeds and at the last phase.
+    """
+    runs: dict[tuple[str, str], list[list[dict]]] = {}
+    for (system, env, _), phase_rows in load_phases(out).items():
+        runs.setdefault((system, env), []).append(phase_rows)
+    if not any(system.split("+")[0] == "speq_crossq" for system, _ in runs):
+        return []
+    lines = [
+        "",
+        "The phases' diagnostics, SPEQ's critics beside CrossQ's: the Q-bias / |MC return| on the buffer's last "
+        "complete episodes and the critic loss (mean of 500 updates) at a phase's start and end; the mean over "
+        "every phase of every seed, then the last phase's mean over seeds:",
+        "",
+        "| system | env | seeds | phases | Q-bias before | Q-bias after | loss at start | loss at end "
+        "| last phase: Q-bias before | after | loss at start | at end |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    fields = ("normalized_q_bias_before", "normalized_q_bias_after", "critic_loss_start", "critic_loss_end")
+    for (system, env), group in sorted(runs.items(), key=lambda kv: (kv[0][1], system_rank(kv[0][0]))):
+        every = [f"{np.nanmean([r[f] for run in group for r in run]):,.3f}" for f in fields]
+        last = [f"{np.nanmean([run[-1][f] for run in group]):,.3f}" for f in fields]
+        phases = np.mean([len(run) for run in group])
+        lines.append(f"| {system} | {env} | {len(group)} | {phases:.1f} | " + " | ".join(every + last) + " |")
+    return lines
