@@ -644,6 +644,11 @@ def test_against_crossq_at_equal_env_steps_and_at_equal_minutes() -> None:
     # within CrossQ's 30 minutes SPEQ's last evaluation is the one after its phase at 50k: 150 against 500
     assert "| A-v0 | speq - crossq_small | 30.0 | 150.0 | 500.0 | -350.0 |" in table, table
     assert versus.versus_table([r for r in rows if r["system"] == "speq"], stats.final_rows(rows[:6]), "m") == []
+    # a tagged variant's systems among their own, and no equal minutes from the runs' own wall clocks
+    tagged = [{**r, "system": r["system"] + "+nc"} for r in rows]
+    table = "\n".join(versus.versus_table(rows + tagged, stats.final_rows(rows + tagged), "wall minutes", measured=False))
+    assert "| A-v0 | SPEQ against CrossQ at width 256: speq+nc - crossq_small+nc | -100.0 |" in table, table
+    assert "speq - crossq_small+nc" not in table and "The same pairs at equal minutes" not in table, table
 
 
 def test_the_phase_diagnostics_put_crossq_s_critics_beside_speq_s(tmp_path: Path) -> None:

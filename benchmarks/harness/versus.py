@@ -42,19 +42,33 @@ def score_at(rows: list[dict], minutes: float) -> float:
     return float(within[-1]["mean_return"])
 
 
-def versus_table(rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str) -> list[str]:
+def versus_table(
+    rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, measured: bool = True
+) -> list[str]:
     """
     Where CrossQ ran: per env, each system's seeds, gradient steps, minutes and score at the last env step, the
     means over the envs where every system of the table ran, and the differences of :data:`PAIRS` at equal env
     steps and at equal minutes (the minutes of the faster system of the pair, each run's score its last
-    evaluation within them).
+    evaluation within them). A tagged variant's systems (``crossq_small+nocfrc``, ...) among their own.
+
+    :param measured: whether the rows' minutes are measured alike (``report --minutes``); the runs' own wall
+        clocks, from shared cores and other machines, get no comparison at equal minutes
     """
-    systems = [s for s in SYSTEMS if any(k[0] == s for k in final)]
-    if not any(s.startswith("crossq") or s == "speq_crossq" for s in systems):
+    tags = sorted({k[0].partition("+")[2] for k in final})
+    return [line for tag in tags for line in versus_variant(rows, final, minutes_label, f"+{tag}" if tag else "", measured)]
+
+
+def versus_variant(
+    rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, suffix: str, measured: bool
+) -> list[str]:
+    """:func:`versus_table` for the systems named ``<system><suffix>``."""
+    systems = [s + suffix for s in SYSTEMS if any(k[0] == s + suffix for k in final)]
+    if not any(s.startswith(("crossq", "speq_crossq")) for s in systems):
         return []
     envs = sorted({k[1] for k in final if k[0] in systems})
     runs = {(s, e): [v for k, v in sorted(final.items()) if k[:2] == (s, e)] for s in systems for e in envs}
-    lines = ["", f"Against CrossQ at the last env step (score rule and +- as above; {minutes_label}):", ""]
+    variant = f", the variant {suffix[1:]}" if suffix else ""
+    lines = ["", f"Against CrossQ at the last env step{variant} (score rule and +- as above; {minutes_label}):", ""]
     lines += ["| env | system | seeds | gradient steps | minutes | score |", "|---|---|---|---|---|---|"]
     for e in envs:
         for s in systems:
@@ -74,13 +88,13 @@ def versus_table(rows: list[dict], final: dict[tuple[str, str, int], dict], minu
             lines.append(f"| mean of {len(envs)} envs | {s} | - | {grads:,.0f} | {minutes:,.1f} | {score:,.1f} |")
     differences, at_minutes = [], []
     for e in envs:
-        for a, b, what in PAIRS:
+        for a, b, what in ((a + suffix, b + suffix, what) for a, b, what in PAIRS):
             if not (runs.get((a, e)) and runs.get((b, e))):
                 continue
             x, y = (np.array([v["mean_return"] for v in runs[(s, e)]]) for s in (a, b))
             differences.append(f"| {e} | {what}: {a} - {b} | {interval_cells(x, y, a, b)} |")
             budget = min(np.mean([v["minutes"] for v in runs[(s, e)]]) for s in (a, b))
-            if not np.isfinite(budget):
+            if not (measured and np.isfinite(budget)):
                 continue
             per_run = {s: np.array([score_at(curve(rows, v), budget) for v in runs[(s, e)]]) for s in (a, b)}
             at_minutes.append(
@@ -91,6 +105,11 @@ def versus_table(rows: list[dict], final: dict[tuple[str, str, int], dict], minu
     if differences:
         lines += ["", "The differences at the last env step (interval rules as above):", "", header, "|---|---|---|---|---|"]
         lines += differences
+    if differences and not measured:
+        lines += [
+            "",
+            "No comparison at equal minutes: these minutes are the runs' own wall clocks (shared cores, other machines).",
+        ]
     if at_minutes:
         lines += [
             "",
