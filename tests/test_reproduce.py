@@ -624,7 +624,7 @@ def test_the_report_refuses_a_missing_minutes_file(tmp_path: Path) -> None:
     assert result.returncode == 2 and "--minutes: no file nope.json" in result.stderr
 
 
-def test_against_crossq_at_equal_env_steps_and_at_equal_minutes() -> None:
+def test_against_crossq_at_equal_env_steps_and_at_equal_minutes(tmp_path: Path) -> None:
     # SPEQ evaluates twice at 50k (before and after a phase, 5 minutes apart); CrossQ reaches 100k in 30 minutes
     versus, stats = harness_module("versus"), harness_module("stats")
     curves = {
@@ -638,15 +638,21 @@ def test_against_crossq_at_equal_env_steps_and_at_equal_minutes() -> None:
         for (s, seed), points in curves.items()
         for steps, m, r in points
     ]
-    table = "\n".join(versus.versus_table(rows, stats.final_rows(rows), "minutes (measured alike)"))
-    assert "| A-v0 | speq | 0, 1 | 100,000 | 60.0 | 400.0 +- 141.4 |" in table, table
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "speq__A-v0__1.json").write_text(json.dumps({"provenance": [{"commit": "abc"}]}))
+    table = "\n".join(versus.versus_table(tmp_path, rows, stats.final_rows(rows), "minutes (measured alike)"))
+    # SPEQ's seed 0 recorded no provenance: made before the dropout-mask fix, which changes SPEQ; CrossQ has none
+    assert "| A-v0 | speq | 0, 1 | 100,000 | 60.0 | 400.0 +- 141.4 | 1 of 2 |" in table, table
+    assert "| A-v0 | crossq_small | 0, 1 | 100,000 | 30.0 | 500.0 +- 141.4 | - |" in table, table
     assert "| A-v0 | SPEQ against CrossQ at width 256: speq - crossq_small | -100.0 |" in table, table
     # within CrossQ's 30 minutes SPEQ's last evaluation is the one after its phase at 50k: 150 against 500
     assert "| A-v0 | speq - crossq_small | 30.0 | 150.0 | 500.0 | -350.0 |" in table, table
-    assert versus.versus_table([r for r in rows if r["system"] == "speq"], stats.final_rows(rows[:6]), "m") == []
+    assert versus.versus_table(tmp_path, rows[:6], stats.final_rows(rows[:6]), "m") == []
     # a tagged variant's systems among their own, and no equal minutes from the runs' own wall clocks
     tagged = [{**r, "system": r["system"] + "+nc"} for r in rows]
-    table = "\n".join(versus.versus_table(rows + tagged, stats.final_rows(rows + tagged), "wall minutes", measured=False))
+    table = "\n".join(
+        versus.versus_table(tmp_path, rows + tagged, stats.final_rows(rows + tagged), "wall minutes", measured=False)
+    )
     assert "| A-v0 | SPEQ against CrossQ at width 256: speq+nc - crossq_small+nc | -100.0 |" in table, table
     assert "speq - crossq_small+nc" not in table and "The same pairs at equal minutes" not in table, table
 

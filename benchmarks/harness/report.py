@@ -79,7 +79,7 @@ def report(out: Path, minutes_path: Path | None = None, anchors_path: Path | Non
         phase_variants=phase_variant_table(final),
         sawtooth=sawtooth_table(main_rows, out),
         anchors=anchor_table(anchors, final, max(r["env_steps"] for r in main_rows)) if anchors is not None else [],
-        versus=versus_table(main_rows, final, minutes_label, measured=bool(timing)),
+        versus=versus_table(out, main_rows, final, minutes_label, measured=bool(timing)),
         phase_diagnostics=phase_diagnostics_table(out),
     )
     if (out / "before_mask_fix" / "runs").is_dir():

@@ -5,12 +5,14 @@ at the runs' last env step and at equal minutes, with the differences of their m
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
 
 from harness.records import load_phases, system_rank
 from harness.stats import difference_ci, mean_std, welch_ci
+from harness.tables import unrecorded
 
 #: the systems of the comparison, in the order of its table
 SYSTEMS = ["sac", "speq", "droq", "crossq_small", "crossq", "speq_crossq"]
@@ -43,7 +45,7 @@ def score_at(rows: list[dict], minutes: float) -> float:
 
 
 def versus_table(
-    rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, measured: bool = True
+    out: Path, rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, measured: bool = True
 ) -> list[str]:
     """
     Where CrossQ ran: per env, each system's seeds, gradient steps, minutes and score at the last env step, the
@@ -51,15 +53,18 @@ def versus_table(
     steps and at equal minutes (the minutes of the faster system of the pair, each run's score its last
     evaluation within them). A tagged variant's systems (``crossq_small+nocfrc``, ...) among their own.
 
+    :param out: the results folder (its runs' JSONs say which were made before the dropout-mask fix)
     :param measured: whether the rows' minutes are measured alike (``report --minutes``); the runs' own wall
         clocks, from shared cores and other machines, get no comparison at equal minutes
     """
     tags = sorted({k[0].partition("+")[2] for k in final})
-    return [line for tag in tags for line in versus_variant(rows, final, minutes_label, f"+{tag}" if tag else "", measured)]
+    return [
+        line for tag in tags for line in versus_variant(out, rows, final, minutes_label, f"+{tag}" if tag else "", measured)
+    ]
 
 
 def versus_variant(
-    rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, suffix: str, measured: bool
+    out: Path, rows: list[dict], final: dict[tuple[str, str, int], dict], minutes_label: str, suffix: str, measured: bool
 ) -> list[str]:
     """:func:`versus_table` for the systems named ``<system><suffix>``."""
     systems = [s + suffix for s in SYSTEMS if any(k[0] == s + suffix for k in final)]
@@ -68,15 +73,20 @@ def versus_variant(
     envs = sorted({k[1] for k in final if k[0] in systems})
     runs = {(s, e): [v for k, v in sorted(final.items()) if k[:2] == (s, e)] for s in systems for e in envs}
     variant = f", the variant {suffix[1:]}" if suffix else ""
-    lines = ["", f"Against CrossQ at the last env step{variant} (score rule and +- as above; {minutes_label}):", ""]
-    lines += ["| env | system | seeds | gradient steps | minutes | score |", "|---|---|---|---|---|---|"]
+    lines = [
+        "",
+        f"Against CrossQ at the last env step{variant} (score rule and +- as above; {minutes_label}; 'before the fix': "
+        "runs made before the dropout-mask fix, which it changes, as the provenance table lists them):",
+        "",
+    ]
+    lines += ["| env | system | seeds | gradient steps | minutes | score | before the fix |", "|---|---|---|---|---|---|---|"]
     for e in envs:
         for s in systems:
             if group := runs[(s, e)]:
                 lines.append(
                     f"| {e} | {s} | {', '.join(str(v['seed']) for v in group)} | "
                     f"{np.mean([v['gradient_steps'] for v in group]):,.0f} | {np.mean([v['minutes'] for v in group]):,.1f} | "
-                    f"{mean_std([v['mean_return'] for v in group])} |"
+                    f"{mean_std([v['mean_return'] for v in group])} | {before_fix(out, group)} |"
                 )
     everywhere = [s for s in systems if all(runs[(s, e)] for e in envs)]
     if len(envs) > 1 and everywhere:
@@ -85,7 +95,7 @@ def versus_variant(
                 np.mean([np.mean([v[key] for v in runs[(s, e)]]) for e in envs])
                 for key in ("gradient_steps", "minutes", "mean_return")
             )
-            lines.append(f"| mean of {len(envs)} envs | {s} | - | {grads:,.0f} | {minutes:,.1f} | {score:,.1f} |")
+            lines.append(f"| mean of {len(envs)} envs | {s} | - | {grads:,.0f} | {minutes:,.1f} | {score:,.1f} | |")
     differences, at_minutes = [], []
     for e in envs:
         for a, b, what in ((a + suffix, b + suffix, what) for a, b, what in PAIRS):
@@ -121,6 +131,18 @@ def versus_variant(
             *at_minutes,
         ]
     return lines
+
+
+def before_fix(out: Path, group: list[dict]) -> str:
+    """How many of a system's runs on an env were made before the dropout-mask fix and are changed by it."""
+    names = [f"{v['system']}__{v['env']}__{v['seed']}" for v in group]
+    made = [name for name in names if not recorded(out / "runs" / f"{name}.json") and "changes it" in unrecorded(name)]
+    return f"{len(made)} of {len(names)}" if made else "-"
+
+
+def recorded(path: Path) -> bool:
+    """Whether a run's JSON records what made it (runs since the dropout-mask fix do)."""
+    return path.exists() and bool(json.loads(path.read_text()).get("provenance"))
 
 
 def curve(rows: list[dict], last: dict) -> list[dict]:
