@@ -77,3 +77,13 @@ def final_rows(rows: list[dict]) -> dict[tuple[str, str, int], dict]:
         ]
         final[key] = {**last, "end_mean": float(np.mean(at_end)), "end_evals": len(at_end)}
     return final
+
+
+def interval_cells(x: np.ndarray, y: np.ndarray, a: str, b: str) -> str:
+    """``mean(x) - mean(y)`` with its 95% bootstrap and Welch intervals, as table cells (none over one seed)."""
+    single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
+    if single:  # an interval over one run would hide that side's spread
+        none = f"none: one seed of {' and '.join(single)}"
+        return f"{x.mean() - y.mean():,.1f} | {none} | {none}"
+    boot, welch = difference_ci(x, y), welch_ci(x, y)
+    return f"{x.mean() - y.mean():,.1f} | [{boot[0]:,.1f}, {boot[1]:,.1f}] | [{welch[0]:,.1f}, {welch[1]:,.1f}]"

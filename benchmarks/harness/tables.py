@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.records import CLAIM, ORDER, PAPER_RATIOS, load_phases, phase_updates, preset_of, system_rank
-from harness.stats import bootstrap_ci, difference_ci, iqm, mean_std, sample_std, welch_ci
+from harness.stats import bootstrap_ci, difference_ci, interval_cells, iqm, mean_std, sample_std, welch_ci
 
 
 def phase_variant_table(final: dict[tuple[str, str, int], dict]) -> list[str]:
@@ -114,15 +114,7 @@ def differences_table(final: dict[tuple[str, str, int], dict], both: list[str]) 
         for a, b, what in pairs:
             if scores.get((a, e)) and scores.get((b, e)):
                 x, y = np.array(scores[(a, e)]), np.array(scores[(b, e)])
-                single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
-                if single:  # an interval over one run would hide that side's spread
-                    interval = welch = f"none: one seed of {' and '.join(single)}"
-                else:
-                    lo, hi = difference_ci(x, y)
-                    interval = f"[{lo:,.1f}, {hi:,.1f}]"
-                    lo, hi = welch_ci(x, y)
-                    welch = f"[{lo:,.1f}, {hi:,.1f}]"
-                differences.append(f"| {e} | {what}: {a} - {b} | {x.mean() - y.mean():,.1f} | {interval} | {welch} |")
+                differences.append(f"| {e} | {what}: {a} - {b} | {interval_cells(x, y, a, b)} |")
     if differences:
         against = ", and SPEQ against DroQ" if both else ""  # named only where DroQ's runs are in the table
         lines += [

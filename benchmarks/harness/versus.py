@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from harness.records import load_phases, system_rank
-from harness.stats import difference_ci, mean_std, welch_ci
+from harness.stats import interval_cells, mean_std
 from harness.tables import unrecorded
 
 #: the systems of the comparison, in the order of its table
@@ -23,16 +23,6 @@ PAIRS = [
     ("speq_crossq", "crossq_small", "what the phases add to CrossQ's critics"),
     ("speq_crossq", "speq", "CrossQ's critics against SPEQ's, both with phases"),
 ]
-
-
-def interval_cells(x: np.ndarray, y: np.ndarray, a: str, b: str) -> str:
-    """``mean(x) - mean(y)`` with its 95% bootstrap and Welch intervals, as table cells (none over one seed)."""
-    single = [s for s, values in ((a, x), (b, y)) if len(values) < 2]
-    if single:  # an interval over one run would hide that side's spread
-        none = f"none: one seed of {' and '.join(single)}"
-        return f"{x.mean() - y.mean():,.1f} | {none} | {none}"
-    boot, welch = difference_ci(x, y), welch_ci(x, y)
-    return f"{x.mean() - y.mean():,.1f} | [{boot[0]:,.1f}, {boot[1]:,.1f}] | [{welch[0]:,.1f}, {welch[1]:,.1f}]"
 
 
 def score_at(rows: list[dict], minutes: float) -> float:
